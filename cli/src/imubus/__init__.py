@@ -1,0 +1,1 @@
+"""imubus command line: runs the whole pipeline and the offline tools."""

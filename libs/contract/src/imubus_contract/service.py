@@ -1,0 +1,143 @@
+"""Service runtime: session, liveliness token, status reports, counted errors, clean shutdown."""
+
+import argparse
+import json
+import logging
+import os
+import signal
+import threading
+import time
+from collections import Counter, deque
+
+import numpy as np
+import zenoh
+
+from . import keys, session
+
+DEFAULT_DEVICE = "imu0"
+_LOG_EVERY_S = 5.0  # repeated errors of one reason are logged at most this often
+
+
+def make_parser(service: str, description: str) -> argparse.ArgumentParser:
+    """An argument parser with the options every service shares (device, duration, logging, zenoh)."""
+    p = argparse.ArgumentParser(prog=f"imubus-{service}", description=description,
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--device", default=os.environ.get("IMUBUS_DEVICE", DEFAULT_DEVICE),
+                   help="device name, the <device> in imu/<device>/... (env IMUBUS_DEVICE)")
+    p.add_argument("--duration", type=float, default=None, metavar="SECONDS",
+                   help="stop after this many seconds (default: run until SIGINT/SIGTERM)")
+    p.add_argument("--status-period", type=float, default=1.0, metavar="SECONDS",
+                   help="period of the JSON status report on imu/<device>/status/<service>")
+    p.add_argument("--log-level", default=os.environ.get("IMUBUS_LOG_LEVEL", "INFO"),
+                   choices=["DEBUG", "INFO", "WARNING", "ERROR"], help="log level (env IMUBUS_LOG_LEVEL)")
+    session.add_arguments(p)
+    return p
+
+
+def setup_logging(service: str, level: str = "INFO") -> logging.Logger:
+    """Log lines 'time level service: message' on stderr."""
+    logging.basicConfig(level=level, format=f"%(asctime)s %(levelname)s {service}: %(message)s")
+    return logging.getLogger(f"imubus.{service}")
+
+
+class Service:
+    """One running service: use as a context manager, then call wait()."""
+
+    def __init__(self, name: str, args: argparse.Namespace):
+        self.name = name
+        self.device = keys.check_name(args.device, "device")
+        self.args = args
+        self.log = setup_logging(name, args.log_level)
+        self.counters: Counter[str] = Counter()
+        self.state = "starting"
+        self.detail: dict = {}
+        self.stop_event = threading.Event()
+        self.session: zenoh.Session | None = None
+        self._lock = threading.Lock()
+        self._latency_ms: deque[float] = deque(maxlen=4096)
+        self._last_logged: dict[str, float] = {}
+        self._started = time.monotonic()
+        self._prev = (self._started, Counter())
+        self._thread: threading.Thread | None = None
+
+    # -- lifetime -------------------------------------------------------------------------------
+    def __enter__(self) -> "Service":
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: self.stop_event.set())
+        self.session = session.open_session(self.args)
+        self._token = self.session.liveliness().declare_token(keys.alive(self.device, self.name))
+        self._status_pub = self.session.declare_publisher(keys.status(self.device, self.name))
+        self._thread = threading.Thread(target=self._report_loop, name=f"{self.name}-status", daemon=True)
+        self._thread.start()
+        self.log.info("started on device %r (zenoh id %s)", self.device, self.session.zid())
+        return self
+
+    def wait(self) -> None:
+        """Block until SIGINT/SIGTERM, stop() or --duration elapses."""
+        self.stop_event.wait(self.args.duration)
+        self.stop_event.set()
+
+    def stop(self) -> None:
+        """Ask the service to stop (from any thread)."""
+        self.stop_event.set()
+
+    def __exit__(self, *exc) -> None:
+        self.stop_event.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2 * self.args.status_period + 1)
+        self.state = "stopped"
+        try:
+            self._publish_status()
+            self._token.undeclare()
+        finally:
+            self.session.close()  # a process that exits without closing its session can hang
+        self.log.info("stopped: %s", dict(self.counters))
+
+    # -- reporting ------------------------------------------------------------------------------
+    def count(self, name: str, n: int = 1) -> None:
+        """Add n to a named counter reported in the status."""
+        with self._lock:
+            self.counters[name] += n
+
+    def drop(self, reason: str, message: str, n: int = 1) -> None:
+        """Count n dropped inputs under `reason` and log it, rate-limited per reason."""
+        self.count(f"dropped_{reason}", n)
+        now = time.monotonic()
+        if now - self._last_logged.get(reason, -1e9) >= _LOG_EVERY_S:
+            self._last_logged[reason] = now
+            self.log.warning("dropped (%s, %d so far): %s", reason, self.counters[f"dropped_{reason}"], message)
+
+    def observe_latency(self, t_host_ns: np.ndarray) -> None:
+        """Record end-to-end latency (ms) from the samples' host receive times to now."""
+        now = time.time_ns()
+        with self._lock:
+            self._latency_ms.extend(((now - np.asarray(t_host_ns, dtype=np.int64)) / 1e6).tolist())
+
+    def status(self) -> dict:
+        """The current status report as a dict."""
+        with self._lock:
+            lat = np.array(self._latency_ms)
+            self._latency_ms.clear()
+            counters = dict(self.counters)
+        now, (then, before) = time.monotonic(), self._prev
+        self._prev = (now, Counter(counters))
+        rates = {k: round((v - before[k]) / max(now - then, 1e-9), 2) for k, v in counters.items()}
+        report = {
+            "service": self.name, "device": self.device, "pid": os.getpid(), "state": self.state,
+            "uptime_s": round(time.monotonic() - self._started, 3), "time_ns": time.time_ns(),
+            "counters": counters, "rates_hz": rates, "detail": self.detail,
+        }
+        if lat.size:
+            report["latency_ms"] = {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
+                                    "n": int(lat.size)}
+        return report
+
+    def _publish_status(self) -> None:
+        self._status_pub.put(json.dumps(self.status()), encoding=zenoh.Encoding.APPLICATION_JSON)
+
+    def _report_loop(self) -> None:
+        while not self.stop_event.wait(self.args.status_period):
+            try:
+                self._publish_status()
+            except Exception as e:  # a failed report must not take the service down
+                self.log.warning("status report failed: %s", e)

@@ -1,0 +1,1 @@
+"""imubus fuse service: fuses calibrated samples into attitude"""

@@ -1,0 +1,1 @@
+"""imubus viz service: draws every imubus stream in rerun"""

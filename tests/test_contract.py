@@ -1,0 +1,118 @@
+"""The wire contract: key expressions, codec round trips, malformed payloads, frame conventions."""
+
+import numpy as np
+import pytest
+
+from imubus_contract import codec, frames, keys
+from imubus_contract.messages import DTYPES, Kind, empty
+
+
+def test_keys():
+    assert keys.raw("imu0") == "imu/imu0/raw"
+    assert keys.calibrated("imu0") == "imu/imu0/calibrated"
+    assert keys.attitude("imu0", "starlino") == "imu/imu0/attitude/starlino"
+    assert keys.truth("imu0") == "imu/imu0/truth"
+    assert keys.status("imu0", "fuse") == "imu/imu0/status/fuse"
+    assert keys.parse("imu/imu0/attitude/starlino") == ("imu0", "attitude", "starlino")
+    assert keys.parse("imu/imu0/raw") == ("imu0", "raw", None)
+    for bad in ("", "a/b", "*", "a b", "**"):
+        with pytest.raises(ValueError):
+            keys.raw(bad)
+    with pytest.raises(ValueError):
+        keys.parse("other/imu0/raw")
+
+
+def _filled(kind, n, rng):
+    batch = empty(kind, n)
+    for name in batch.dtype.names:
+        field = batch[name]
+        if field.dtype.kind == "f":
+            batch[name] = rng.normal(size=field.shape)
+        else:
+            info = np.iinfo(field.dtype)
+            batch[name] = rng.integers(max(info.min, -2**62), min(info.max, 2**62), size=field.shape)
+    return batch
+
+
+@pytest.mark.parametrize("kind", list(Kind))
+@pytest.mark.parametrize("n", [0, 1, 250])
+def test_round_trip(kind, n):
+    batch = _filled(kind, n, np.random.default_rng(n))
+    payload = codec.encode(kind, batch)
+    assert len(payload) == codec.HEADER_SIZE + n * DTYPES[kind].itemsize
+    got_kind, got = codec.decode(payload, expected=kind)
+    assert got_kind == kind
+    assert got.tobytes() == batch.tobytes()
+    got["flags"] = 1  # decoded batches are writable copies
+    assert got.flags.writeable
+
+
+def test_header_is_little_endian_and_documented():
+    batch = empty(Kind.RAW, 2)
+    batch["seq"] = [1, 2]
+    payload = codec.encode(Kind.RAW, batch)
+    assert payload[:4] == b"IMUB" and payload[4] == codec.VERSION and payload[5] == Kind.RAW
+    assert int.from_bytes(payload[6:8], "little") == DTYPES[Kind.RAW].itemsize == 52
+    assert int.from_bytes(payload[8:12], "little") == 2
+    assert int.from_bytes(payload[12:20], "little") == 1
+
+
+def test_record_sizes_are_fixed():
+    assert {k.name: d.itemsize for k, d in DTYPES.items()} == {
+        "RAW": 52, "CALIBRATED": 80, "ATTITUDE": 164, "TRUTH": 84}
+
+
+@pytest.mark.parametrize("mutate, message", [
+    (lambda p: p[:5], "shorter than"),
+    (lambda p: b"XXXX" + p[4:], "bad magic"),
+    (lambda p: p[:4] + bytes([99]) + p[5:], "unsupported version 99"),
+    (lambda p: p[:5] + bytes([77]) + p[6:], "unknown message kind 77"),
+    (lambda p: p[:6] + (53).to_bytes(2, "little") + p[8:], "record size"),
+    (lambda p: p[:-1], "does not hold"),
+    (lambda p: p + b"\0", "does not hold"),
+    (lambda p: p[:8] + (2**32 - 1).to_bytes(4, "little") + p[12:], "does not hold"),
+])
+def test_malformed_payloads_raise_codec_error(mutate, message):
+    payload = codec.encode(Kind.RAW, empty(Kind.RAW, 3))
+    with pytest.raises(codec.CodecError, match=message):
+        codec.decode(mutate(payload))
+
+
+def test_wrong_kind_is_refused():
+    payload = codec.encode(Kind.RAW, empty(Kind.RAW, 1))
+    with pytest.raises(codec.CodecError, match="RAW message where CALIBRATED"):
+        codec.decode(payload, expected=Kind.CALIBRATED)
+
+
+def test_encode_refuses_wrong_dtype():
+    with pytest.raises(TypeError):
+        codec.encode(Kind.RAW, empty(Kind.CALIBRATED, 1))
+
+
+def test_random_bytes_never_escape_as_other_errors():
+    rng = np.random.default_rng(7)
+    for _ in range(2000):
+        blob = rng.integers(0, 256, size=int(rng.integers(0, 80)), dtype=np.uint8).tobytes()
+        if rng.random() < 0.5:
+            blob = b"IMUB\x01" + blob
+        try:
+            codec.decode(blob)
+        except codec.CodecError:
+            pass
+
+
+def test_frames_conventions():
+    # Level: up is +z, identity quaternion.
+    np.testing.assert_allclose(frames.quat_from_up([0, 0, 1]), [1, 0, 0, 0], atol=1e-15)
+    # Roll +90° about x: the sensor's +y axis points up.
+    up = np.array([0.0, 1.0, 0.0])
+    roll, pitch = frames.roll_pitch_from_up(up)
+    assert roll == pytest.approx(np.pi / 2) and pitch == pytest.approx(0)
+    np.testing.assert_allclose(frames.up_from_quat(frames.quat_from_up(up)), up, atol=1e-12)
+    rng = np.random.default_rng(3)
+    ups = rng.normal(size=(100, 3))
+    ups /= np.linalg.norm(ups, axis=1, keepdims=True)
+    q = frames.quat_from_up(ups)
+    np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1, atol=1e-12)
+    np.testing.assert_allclose(frames.up_from_quat(q), ups, atol=1e-12)
+    assert frames.angle_between([1, 0, 0], [0, 1, 0]) == pytest.approx(np.pi / 2)
