@@ -15,7 +15,8 @@ def test_keys():
     assert keys.status("imu0", "fuse") == "imu/imu0/status/fuse"
     assert keys.parse("imu/imu0/attitude/starlino") == ("imu0", "attitude", "starlino")
     assert keys.parse("imu/imu0/raw") == ("imu0", "raw", None)
-    for bad in ("", "a/b", "*", "a b", "**"):
+    assert keys.status("imu0", keys.ANY) == "imu/imu0/status/*"
+    for bad in ("", "a/b", "a*", "a b", "**", "$*"):
         with pytest.raises(ValueError):
             keys.raw(bad)
     with pytest.raises(ValueError):
@@ -116,3 +117,22 @@ def test_frames_conventions():
     np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1, atol=1e-12)
     np.testing.assert_allclose(frames.up_from_quat(q), ups, atol=1e-12)
     assert frames.angle_between([1, 0, 0], [0, 1, 0]) == pytest.approx(np.pi / 2)
+
+
+def test_contract_document_matches_the_dtypes():
+    """docs/contract.md's record tables state the same offsets and sizes as messages.py."""
+    import re
+    from pathlib import Path
+
+    doc = (Path(__file__).parents[1] / "docs" / "contract.md").read_text()
+    for kind, dtype in DTYPES.items():
+        section = re.search(rf"### Kind {int(kind)}, {kind.name} \((\d+) bytes\)(.*?)(?=\n### |\Z)", doc, re.S)
+        assert section, f"no section for {kind.name}"
+        assert int(section.group(1)) == dtype.itemsize
+        rows = re.findall(r"^\| (\d+) \| (\w+)(?:\[(\d)\])? \| `(\w+)`", section.group(2), re.M)
+        own = [n for n in dtype.names if n not in ("seq", "t_sensor_ns", "t_host_ns", "flags")]
+        assert [r[3] for r in rows] == own
+        for offset, typ, count, name in rows:
+            assert dtype.fields[name][1] == int(offset), name
+            size = {"f64": 8, "i32": 4, "u32": 4}[typ] * int(count or 1)
+            assert dtype.fields[name][0].itemsize == size, name

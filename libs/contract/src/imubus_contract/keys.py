@@ -4,11 +4,12 @@ import re
 
 ROOT = "imu"
 ALL = "imu/**"
-_NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
+ANY = "*"  # as a device, algorithm or service name: a selector matching every one
+_NAME = re.compile(r"^([A-Za-z0-9_.-]+|\*)$")
 
 
 def check_name(name: str, what: str = "name") -> str:
-    """Return name if it is a single, wildcard-free key chunk; raise ValueError otherwise."""
+    """Return name if it is one key chunk (or the wildcard ANY); raise ValueError otherwise."""
     if not isinstance(name, str) or not _NAME.match(name):
         raise ValueError(f"invalid {what} {name!r}: use letters, digits, '_', '-' or '.'")
     return name

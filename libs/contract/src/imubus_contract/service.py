@@ -45,6 +45,8 @@ class Service:
 
     def __init__(self, name: str, args: argparse.Namespace):
         self.name = name
+        if args.device == keys.ANY:
+            raise ValueError("a service needs a concrete --device name, not a wildcard")
         self.device = keys.check_name(args.device, "device")
         self.args = args
         self.log = setup_logging(name, args.log_level)

@@ -1,0 +1,27 @@
+# Two commands do all the set-up: `make demo` (the pipeline on a simulated IMU) and `make test`.
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+PACKAGES := libs/contract services/acquire services/calibrate services/fuse services/viz cli
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test bench clean
+
+$(STAMP): constraints.txt $(addsuffix /pyproject.toml,$(PACKAGES))
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check -c constraints.txt \
+		$(addprefix -e ,$(PACKAGES)) pytest pytest-timeout
+	touch $@
+
+demo: $(STAMP)
+	$(BIN)/imubus up --source sim --rrd imubus-demo.rrd
+
+test: $(STAMP)
+	$(BIN)/python -m pytest
+
+bench: $(STAMP)
+	$(BIN)/python bench/latency.py --rate 200
+	$(BIN)/python bench/latency.py --rate 1000 --batch 10
+
+clean:
+	rm -rf $(VENV) imubus-demo.rrd

@@ -1,0 +1,228 @@
+"""`imubus up`: run acquire -> calibrate -> fuse -> viz as supervised processes on one machine.
+
+The supervisor holds the Zenoh rendezvous (a peer listening on loopback, multicast off); every
+service is a peer that connects to it, and gossip over those links lets the services reach each
+other directly. Services run in their own process groups so that Ctrl-C reaches only the
+supervisor, which then stops them in pipeline order (sources first, viz last, so the viewer and
+the .rrd file receive everything that was produced).
+"""
+
+import argparse
+import ctypes
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import zenoh
+
+from imubus_contract import codec, keys, session
+from imubus_contract.frames import roll_pitch_from_up
+from imubus_contract.messages import Kind
+
+SERVICES = ("acquire", "calibrate", "fuse", "viz")
+START_TIMEOUT_S = 30.0  # a cold Python start of four processes on a small board takes a while
+STOP_TIMEOUT_S = 10.0
+
+
+def add_parser(commands) -> None:
+    """Register the `up` subcommand."""
+    p = commands.add_parser(
+        "up", help="run the whole pipeline (acquire, calibrate, fuse, viz) on this machine",
+        description="Start acquire, calibrate, fuse and viz as separate processes talking over Zenoh "
+                    "(peers on loopback, multicast off) and stop them all cleanly on Ctrl-C or after "
+                    "--duration.", formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--source", choices=["sim"], default="sim", help="where samples come from")
+    p.add_argument("--rate", type=float, default=200.0, help="simulator sample rate, Hz")
+    p.add_argument("--device", default="imu0", help="device name, the <device> in imu/<device>/...")
+    p.add_argument("--algorithm", default="starlino", help="fusion algorithm of the fuse service")
+    p.add_argument("--viz", choices=["auto", "spawn", "web", "save", "none"], default="auto",
+                   help="viewer: auto = a local viewer where there is a display, else the web viewer; "
+                        "save = only the --rrd file; none = no viz service")
+    p.add_argument("--rrd", metavar="PATH", help="also save everything viz receives to this .rrd file")
+    p.add_argument("--web-port", type=int, default=9090, help="web viewer HTTP port")
+    p.add_argument("--grpc-port", type=int, default=9876, help="rerun gRPC port the web viewer reads from")
+    p.add_argument("--port", type=int, default=7447, help="loopback TCP port of the Zenoh rendezvous")
+    p.add_argument("--duration", type=float, metavar="SECONDS", help="stop after this many seconds")
+    p.add_argument("--print-period", type=float, default=2.0, metavar="SECONDS",
+                   help="how often to print the latest attitude (0: never)")
+    p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"],
+                   help="log level of every service")
+    p.set_defaults(run=run)
+
+
+def viz_mode(requested: str) -> str:
+    """The viz --mode for the requested viewer: spawn needs a display, else the web viewer."""
+    if requested == "auto":
+        return "spawn" if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY") else "web"
+    return requested
+
+
+def plan(args: argparse.Namespace) -> list[tuple[str, list[str]]]:
+    """The (service, argv) of every process to start, in pipeline order."""
+    common = ["--device", args.device, "--log-level", args.log_level] + session.zenoh_argv(
+        mode="peer", connect=[f"tcp/127.0.0.1:{args.port}"], listen=["tcp/127.0.0.1:0"])
+    py = [sys.executable, "-m"]
+    procs = [
+        ("acquire", py + ["imubus_acquire", "--source", args.source, "--rate", f"{args.rate:g}"] + common),
+        ("calibrate", py + ["imubus_calibrate", "--profile", "acc_gyro"] + common),
+        ("fuse", py + ["imubus_fuse", "--algorithm", args.algorithm] + common),
+    ]
+    if args.viz != "none":
+        viz = py + ["imubus_viz", "--mode", viz_mode(args.viz), "--web-port", str(args.web_port),
+                    "--grpc-port", str(args.grpc_port)]
+        if args.rrd:
+            viz += ["--rrd", os.path.abspath(args.rrd)]
+        procs.append(("viz", viz + common))
+    return procs
+
+
+def _die_with_parent() -> None:
+    """In the child: get SIGTERM if the supervisor dies, and leave the terminal's process group."""
+    os.setsid()
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+class Monitor:
+    """Watches the pipeline over Zenoh: which services are alive and the latest attitude."""
+
+    def __init__(self, sess: zenoh.Session, device: str, algorithm: str):
+        self.alive: set[str] = set()
+        self.latest: dict[str, np.ndarray] = {}
+        self.status: dict[str, dict] = {}
+        self._lock = threading.Lock()
+        self._subs = [
+            sess.liveliness().declare_subscriber(keys.alive(device, "*"), self._on_alive, history=True),
+            sess.declare_subscriber(keys.attitude(device, algorithm), self._on_data),
+            sess.declare_subscriber(keys.truth(device), self._on_data),
+            sess.declare_subscriber(keys.status(device, "*"), self._on_status),
+        ]
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        service = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._lock:
+            (self.alive.add if sample.kind == zenoh.SampleKind.PUT else self.alive.discard)(service)
+
+    def _on_data(self, sample: zenoh.Sample) -> None:
+        try:
+            kind, batch = codec.decode(sample.payload.to_bytes())
+        except codec.CodecError:
+            return  # the services count malformed payloads; the monitor only displays
+        if len(batch):
+            with self._lock:
+                self.latest[kind.name] = batch[-1]
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        try:
+            report = json.loads(sample.payload.to_string())
+            with self._lock:
+                self.status[report["service"]] = report
+        except (ValueError, KeyError, TypeError):
+            pass
+
+    def line(self) -> str:
+        """One human line: latest fused roll/pitch against the truth, and the raw sample rate."""
+        with self._lock:
+            att, truth = self.latest.get(Kind.ATTITUDE.name), self.latest.get(Kind.TRUTH.name)
+            acq = self.status.get("acquire", {})
+        if att is None:
+            return "waiting for attitude..."
+        text = f"t={att['t_sensor_ns'] / 1e9:7.2f}s  roll {np.degrees(att['roll']):7.1f}°  " \
+               f"pitch {np.degrees(att['pitch']):7.1f}°"
+        if truth is not None:
+            r, p = roll_pitch_from_up(truth["up"])
+            text += f"   (truth roll {np.degrees(r):7.1f}°  pitch {np.degrees(p):7.1f}°)"
+        rate = acq.get("rates_hz", {}).get("samples_published")
+        return text + (f"   raw {rate:.0f} Hz" if rate else "")
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+
+
+def _open_rendezvous(port: int) -> zenoh.Session:
+    config = session.build_config(argparse.Namespace(
+        zenoh_mode="peer", zenoh_listen=f"tcp/127.0.0.1:{port}", zenoh_connect="none",
+        zenoh_multicast=None, zenoh_config=None))
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as e:
+        raise SystemExit(f"imubus up: cannot listen on tcp/127.0.0.1:{port} ({e}); "
+                         "is another imubus up or a zenohd running? Choose another --port.") from None
+
+
+def _stop(children: list[tuple[str, subprocess.Popen]]) -> dict[str, int]:
+    """Stop the processes in pipeline order (SIGINT, then SIGKILL after a timeout); their exit codes."""
+    codes = {}
+    for name, proc in children:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(STOP_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                print(f"imubus up: {name} did not stop within {STOP_TIMEOUT_S:.0f} s; killing it", file=sys.stderr)
+                proc.kill()
+                proc.wait()
+        codes[name] = proc.returncode
+    return codes
+
+
+def run(args: argparse.Namespace) -> int:
+    """Start the pipeline, report where to look, stop it cleanly; 0 when every service stopped cleanly."""
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    rendezvous = _open_rendezvous(args.port)
+    monitor = Monitor(rendezvous, args.device, args.algorithm)
+    children: list[tuple[str, subprocess.Popen]] = []
+    failed = None
+    try:
+        for name, argv in plan(args):
+            children.append((name, subprocess.Popen(argv, preexec_fn=_die_with_parent)))
+        expected = {name for name, _ in children}
+        deadline = time.monotonic() + START_TIMEOUT_S
+        started = time.monotonic()
+        announced = False
+        next_print = started + args.print_period
+        while not stop.is_set():
+            failed = next((n for n, p in children if p.poll() is not None), None)
+            if failed:
+                print(f"imubus up: {failed} exited with code {dict(children)[failed].returncode}; stopping",
+                      file=sys.stderr)
+                break
+            now = time.monotonic()
+            if not announced and expected <= monitor.alive:
+                announced = True
+                print(f"imubus up: {', '.join(expected)} running on device {args.device!r} "
+                      f"(zenoh rendezvous tcp/127.0.0.1:{args.port}) after {now - started:.1f} s", flush=True)
+                if args.rrd:
+                    print(f"imubus up: recording to {os.path.abspath(args.rrd)}", flush=True)
+                print("imubus up: Ctrl-C stops everything", flush=True)
+            elif not announced and now > deadline:
+                missing = ", ".join(sorted(expected - monitor.alive))
+                print(f"imubus up: {missing} not up after {START_TIMEOUT_S:.0f} s; stopping", file=sys.stderr)
+                failed = missing
+                break
+            if args.print_period > 0 and now >= next_print:
+                next_print = now + args.print_period
+                print(f"imubus up: {monitor.line()}", flush=True)
+            if args.duration is not None and now - started >= args.duration:
+                break
+            stop.wait(0.1)
+    finally:
+        codes = _stop(children)
+        monitor.close()
+        rendezvous.close()
+    bad = {n: c for n, c in codes.items() if c != 0}
+    if bad:
+        print(f"imubus up: unclean exit: {bad}", file=sys.stderr)
+    else:
+        print(f"imubus up: all {len(codes)} services stopped cleanly", flush=True)
+    return 1 if failed or bad else 0

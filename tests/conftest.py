@@ -1,0 +1,84 @@
+"""Shared test helpers: free ports, a Zenoh rendezvous on loopback, waiting on conditions."""
+
+import json
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_DATA = REPO.parent / "shared" / "data"
+
+
+def free_port() -> int:
+    """A TCP port on loopback that is free right now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_until(predicate, timeout: float = 10.0, interval: float = 0.02, what: str = "condition"):
+    """Poll predicate() until it returns a truthy value; fail the test after timeout seconds."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(interval)
+    pytest.fail(f"timed out after {timeout} s waiting for {what}")
+
+
+def peer_config(listen: list[str], connect: list[str]) -> zenoh.Config:
+    """A peer config on explicit endpoints with multicast scouting off."""
+    c = zenoh.Config()
+    c.insert_json5("mode", '"peer"')
+    c.insert_json5("listen/endpoints", json.dumps(listen))
+    c.insert_json5("connect/endpoints", json.dumps(connect))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    return c
+
+
+class Rendezvous:
+    """A test's own Zenoh peer listening on a free loopback port that services connect to."""
+
+    def __init__(self):
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.session = zenoh.open(peer_config([self.endpoint], []))
+
+    def service_args(self, device: str = "test0") -> list[str]:
+        """Common flags for a service process joining this rendezvous."""
+        return ["--device", device, "--zenoh-connect", self.endpoint, "--zenoh-listen", "tcp/127.0.0.1:0"]
+
+    def close(self):
+        self.session.close()
+
+
+@pytest.fixture
+def rendezvous():
+    r = Rendezvous()
+    yield r
+    r.close()
+
+
+def start_service(module: str, args: list[str]) -> subprocess.Popen:
+    """Start `python -m module args` with its output captured."""
+    return subprocess.Popen([sys.executable, "-m", module, *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def stop_service(proc: subprocess.Popen, timeout: float = 10.0) -> tuple[int, str, str]:
+    """SIGINT the process and wait for it; (exit code, stdout, stderr). Kills it after timeout."""
+    if proc.poll() is None:
+        proc.send_signal(2)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
+        pytest.fail(f"{proc.args} did not stop within {timeout} s after SIGINT:\n{err[-3000:]}")
+    return proc.returncode, out, err
