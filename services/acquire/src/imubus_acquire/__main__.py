@@ -1,2 +1,6 @@
-def main():
-    raise SystemExit("not yet")
+"""Entry point of imubus-acquire and `python -m imubus_acquire`."""
+
+from .service import main
+
+if __name__ == "__main__":
+    raise SystemExit(main())

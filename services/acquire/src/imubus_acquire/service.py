@@ -1,0 +1,146 @@
+"""The acquire service: a source's samples, paced on an absolute schedule, onto imu/<device>/raw."""
+
+import argparse
+import math
+import time
+
+import zenoh
+
+from imubus_contract import codec, keys
+from imubus_contract.messages import Kind
+from imubus_contract.service import Service, make_parser, setup_logging
+
+from .board import BoardParams
+from .pacing import Schedule
+from .record import record_csv
+from .sim import DEFAULT_RATE_HZ, Simulator
+
+SOURCES = ("sim",)
+_WARN_EVERY_S = 5.0  # falling behind is logged at most this often
+_BOARD = BoardParams()
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
+    return value
+
+
+def _non_negative_float(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value) or value < 0:
+        raise argparse.ArgumentTypeError(f"must be a non-negative number, got {text!r}")
+    return value
+
+
+def _volt_pair(text: str) -> tuple[float, float]:
+    try:
+        xz, yz = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected two voltages XZ,YZ such as 1.245,1.218, got {text!r}") from None
+    for v in (xz, yz):
+        if not math.isfinite(v) or not 0 <= v <= _BOARD.vref_v:
+            raise argparse.ArgumentTypeError(f"a zero-rate voltage must lie in 0..{_BOARD.vref_v} V, got {v}")
+    return xz, yz
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The imubus-acquire command line."""
+    p = make_parser("acquire", "Acquire IMU samples and publish them as RAW ADC counts on imu/<device>/raw; "
+                               "the simulator also publishes its ground truth on imu/<device>/truth.")
+    p.add_argument("--source", choices=SOURCES, default="sim",
+                   help="where samples come from; sim: a simulated Acc_Gyro board (LIS331AL + LPR550AL, "
+                        "10-bit ADC) moving through a scripted 60 s motion that repeats")
+    p.add_argument("--batch", type=_positive_int, default=1, metavar="N", help="samples per published message")
+    p.add_argument("--record-csv", metavar="FILE",
+                   help="offline: write --duration seconds of samples to FILE as fast as possible, without "
+                        "Zenoh; columns t,AdcRx,AdcRy,AdcRz,AdcGyroXZ,AdcGyroYZ,qw,qx,qy,qz (t in s from 0, "
+                        "the truth quaternion w,x,y,z sensor to earth)")
+    sim = p.add_argument_group("sim source")
+    sim.add_argument("--rate", type=_positive_float, default=DEFAULT_RATE_HZ, metavar="HZ", help="sample rate")
+    sim.add_argument("--seed", type=int, default=0, help="seed of the motion's variations and of the sensor noise")
+    sim.add_argument("--zero-rate-volts", type=_volt_pair, metavar="XZ,YZ",
+                     default=",".join(str(v) for v in _BOARD.gyro_zero_rate_v),
+                     help="true zero-rate output of the gyro's XZ and YZ channels, V (the datasheet says 1.23)")
+    sim.add_argument("--acc-noise", type=_non_negative_float, default=_BOARD.acc_noise_g, metavar="G",
+                     help="accelerometer noise, g rms per axis")
+    sim.add_argument("--gyro-noise", type=_non_negative_float, default=_BOARD.gyro_noise_dps, metavar="DPS",
+                     help="gyro noise, deg/s rms per channel")
+    return p
+
+
+def make_simulator(args: argparse.Namespace) -> Simulator:
+    """The simulator the parsed options describe."""
+    params = BoardParams(gyro_zero_rate_v=args.zero_rate_volts, acc_noise_g=args.acc_noise,
+                         gyro_noise_dps=args.gyro_noise)
+    return Simulator(args.rate, args.seed, params)
+
+
+def publish_sim(svc: Service, sim: Simulator, batch: int) -> None:
+    """Publish the simulator's batches on an absolute schedule until stopped or --duration has elapsed."""
+    # Blocking congestion control: a slow link delays samples rather than dropping them.
+    options = dict(congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
+    raw_pub = svc.session.declare_publisher(keys.raw(svc.device), **options)
+    truth_pub = svc.session.declare_publisher(keys.truth(svc.device), **options)
+    svc.detail = {"source": "sim", "rate_hz": sim.rate_hz, "batch": batch, "samples_published": 0,
+                  "behind_schedule": 0, "max_late_ms": 0.0}
+    svc.state = "running"
+    schedule = Schedule(batch / sim.rate_hz, time.monotonic())
+    end = math.inf if svc.args.duration is None else schedule.start + svc.args.duration
+    last_warning = -math.inf
+    try:
+        while schedule.due <= end:
+            now = time.monotonic()
+            if now > end or svc.stop_event.wait(max(schedule.due - now, 0.0)):
+                break
+            now = time.monotonic()
+            # Behind: the loop publishes at once, without waiting, until the schedule is met again.
+            if schedule.tick(now):
+                svc.count("behind_schedule")
+                if now - last_warning >= _WARN_EVERY_S:
+                    last_warning = now
+                    svc.log.warning("%.1f ms behind schedule (%d times so far); catching up",
+                                    schedule.late_s * 1e3, schedule.behind_episodes)
+            raw, truth = sim.next_batch(batch, time.time_ns())
+            raw_pub.put(codec.encode(Kind.RAW, raw))
+            truth_pub.put(codec.encode(Kind.TRUTH, truth))
+            svc.count("samples_published", batch)
+            svc.detail.update(samples_published=svc.detail["samples_published"] + batch,
+                              behind_schedule=schedule.behind_episodes,
+                              max_late_ms=round(schedule.max_late_s * 1e3, 3))
+    finally:
+        raw_pub.undeclare()
+        truth_pub.undeclare()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run imubus-acquire; return the exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.record_csv is not None:
+        if args.duration is None:
+            parser.error("--record-csv needs --duration SECONDS (of simulated time)")
+        log = setup_logging("acquire", args.log_level)
+        try:
+            rows = record_csv(make_simulator(args), args.record_csv, args.duration)
+        except (OSError, ValueError) as e:
+            log.error("cannot record %s: %s", args.record_csv, e)
+            return 1
+        log.info("wrote %d samples (%.3f s at %g Hz) to %s", rows, rows / args.rate, args.rate, args.record_csv)
+        return 0
+    try:
+        sim = make_simulator(args)
+        with Service("acquire", args) as svc:
+            publish_sim(svc, sim, args.batch)
+    except (zenoh.ZError, ValueError) as e:
+        setup_logging("acquire", args.log_level).error("%s", e)
+        return 1
+    return 0
