@@ -1,0 +1,98 @@
+"""Run a filter over a batch of samples and fill ATTITUDE records from its outputs (pure, no I/O)."""
+
+from dataclasses import dataclass
+
+import numpy as np
+from imubus_contract import frames, messages
+from imubus_contract.messages import (ACC_SATURATED, GAP, GYRO_SATURATED, GYRO_Z_ABSENT, HAS_BIAS,
+                                      INPUT_REJECTED, ZERO_RATE_UNCALIBRATED)
+
+from .filters.base import Filter
+
+# Input flags that still describe the attitude computed from the sample, so they are passed on.
+PASSED_ON = GAP | ZERO_RATE_UNCALIBRATED | ACC_SATURATED | GYRO_SATURATED | GYRO_Z_ABSENT
+
+
+@dataclass
+class Result:
+    """A filter's outputs for N samples."""
+
+    up: np.ndarray  # (N, 3) unit "up" in the sensor frame
+    q: np.ndarray  # (N, 4) sensor-to-earth w, x, y, z
+    bias: np.ndarray  # (N, 3) rad/s, zeros where the HAS_BIAS flag is not set
+    flags: np.ndarray  # (N,) u4, the filter's own attitude flags
+
+
+class Runner:
+    """Feeds one filter batch after batch, keeping the time of the last accepted sample between batches."""
+
+    def __init__(self, filter: Filter):
+        self.filter = filter
+        filter.reset()  # the first sample of a run initialises
+        self._t_last = None
+
+    def run(self, t, gyro, acc, in_flags=None) -> Result:
+        """Fuse N samples: t (N,) in s (float) or ns (integer), gyro (N, 3) rad/s, acc (N, 3) m/s².
+
+        in_flags (N,) are the samples' own flags: an ACC_SATURATED sample does not use its accelerometer.
+        """
+        t = np.asarray(t)
+        scale = 1e-9 if np.issubdtype(t.dtype, np.integer) else 1.0
+        n = len(t)
+        trusted = (np.ones(n, dtype=bool) if in_flags is None
+                   else (np.asarray(in_flags, dtype=np.uint32) & ACC_SATURATED) == 0)
+        f = self.filter
+        update = f.update
+        ups, qs, biases = [], [], []
+        flags = np.zeros(n, dtype=np.uint32)
+        t_last = self._t_last
+        # Python scalars: per-sample numpy indexing would cost more than the filter itself.
+        for i, (ti, g, a, ok) in enumerate(zip(t.tolist(), np.asarray(gyro, dtype=float).tolist(),
+                                               np.asarray(acc, dtype=float).tolist(), trusted.tolist())):
+            dt = 0.0 if t_last is None else (ti - t_last) * scale
+            fl = update(g, a, dt, ok)
+            if not fl & INPUT_REJECTED:
+                t_last = ti
+            flags[i] = fl
+            ups.append(f.up)
+            if f.native_quaternion:
+                qs.append(f.quaternion)
+            if fl & HAS_BIAS:
+                biases.append((i, f.bias))
+        self._t_last = t_last
+        up = np.array(ups, dtype=float).reshape(n, 3)
+        q = np.array(qs, dtype=float).reshape(n, 4) if f.native_quaternion else frames.quat_from_up(up).reshape(n, 4)
+        bias = np.zeros((n, 3))
+        for i, b in biases:
+            bias[i] = b
+        return Result(up=up, q=q, bias=bias, flags=flags)
+
+
+def run(filter: Filter, t, gyro, acc, in_flags=None) -> Result:
+    """Fuse a whole recording from its first sample (the filter is reset first)."""
+    return Runner(filter).run(t, gyro, acc, in_flags)
+
+
+def records(result: Result, source: np.ndarray | None = None) -> np.ndarray:
+    """ATTITUDE records from a Result; seq, times and the flags in PASSED_ON are copied from source."""
+    n = len(result.flags)
+    out = messages.empty(messages.Kind.ATTITUDE, n)
+    up = result.up
+    rx, ry, rz = up[:, 0], up[:, 1], up[:, 2]
+    out["q"] = result.q
+    out["rest"] = up
+    out["axz"] = np.arctan2(rx, rz)
+    out["ayz"] = np.arctan2(ry, rz)
+    out["axr"] = np.arccos(np.clip(rx, -1.0, 1.0))
+    out["ayr"] = np.arccos(np.clip(ry, -1.0, 1.0))
+    out["azr"] = np.arccos(np.clip(rz, -1.0, 1.0))
+    out["roll"], out["pitch"] = frames.roll_pitch_from_up(up)
+    out["bias"] = result.bias
+    flags = result.flags.astype(np.uint32)
+    if source is not None:
+        out["seq"] = source["seq"]
+        out["t_sensor_ns"] = source["t_sensor_ns"]
+        out["t_host_ns"] = source["t_host_ns"]
+        flags |= source["flags"] & np.uint32(PASSED_ON)
+    out["flags"] = flags
+    return out
