@@ -1,1 +1,1 @@
-"""imubus viz service: draws every imubus stream in rerun"""
+"""imubus viz service: draws every imubus stream in rerun."""

@@ -1,2 +1,6 @@
-def main():
-    raise SystemExit("not yet")
+"""imubus-viz entry point."""
+
+from .service import main
+
+if __name__ == "__main__":
+    raise SystemExit(main())

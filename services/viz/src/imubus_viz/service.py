@@ -1,0 +1,258 @@
+"""The viz service: subscribes to imu/** and draws every stream of its device in rerun.
+
+Zenoh callbacks only enqueue (key, payload) on a bounded queue; one worker thread decodes and
+does every rerun call, so the recording is only ever touched from one thread.
+"""
+
+import json
+import os
+import queue
+import shutil
+import socket
+import threading
+import urllib.parse
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from imubus_contract import codec, keys, messages
+from imubus_contract.service import Service, make_parser
+
+MODES = ("spawn", "web", "grpc", "save")
+DEFAULT_GRPC_PORT = 9876
+DEFAULT_WEB_PORT = 9090
+DEFAULT_CONNECT = f"rerun+http://127.0.0.1:{DEFAULT_GRPC_PORT}/proxy"
+FLUSH_TIMEOUT_S = 2.0
+_KINDS = {"raw": messages.Kind.RAW, "calibrated": messages.Kind.CALIBRATED,
+          "attitude": messages.Kind.ATTITUDE, "truth": messages.Kind.TRUTH}
+
+
+def build_parser():
+    """The imubus-viz command line."""
+    p = make_parser("viz", "Draw every imubus stream of a device (raw, calibrated, each attitude, truth, "
+                           "service health) in rerun: a local viewer, a web viewer, a remote viewer or a file.")
+    p.add_argument("--mode", choices=MODES, default="spawn",
+                   help="spawn: start a local rerun viewer (falls back to web when no display is set); "
+                        "web: serve the web viewer for a browser; grpc: stream to a running viewer at --connect; "
+                        "save: only write --rrd")
+    p.add_argument("--rrd", metavar="PATH", help="also write everything to this .rrd file (required by --mode save)")
+    p.add_argument("--web-port", type=int, default=DEFAULT_WEB_PORT, help="HTTP port of the web viewer (web mode)")
+    p.add_argument("--grpc-port", type=int, default=DEFAULT_GRPC_PORT,
+                   help="port of the rerun gRPC server the viewer reads from (web and spawn modes)")
+    p.add_argument("--bind", default="0.0.0.0", metavar="ADDRESS",
+                   help="address the web viewer and gRPC server listen on (web mode); 127.0.0.1 keeps them local")
+    p.add_argument("--connect", default=DEFAULT_CONNECT, metavar="URL",
+                   help="rerun viewer to stream to (grpc mode), rerun+http://HOST:PORT/proxy")
+    p.add_argument("--queue-size", type=int, default=1024, metavar="BATCHES",
+                   help="batches waiting to be drawn before new ones are dropped (and counted)")
+    return p
+
+
+def has_display(env=os.environ) -> bool:
+    """True when a local window can be opened (DISPLAY or WAYLAND_DISPLAY set)."""
+    return bool(env.get("DISPLAY") or env.get("WAYLAND_DISPLAY"))
+
+
+def free_port() -> int:
+    """A TCP port that was free a moment ago on the loopback interface."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def viewer_executable() -> str | None:
+    """The native rerun viewer: the one shipped in the rerun-sdk wheel, so it works without the venv on PATH."""
+    try:
+        import rerun_cli
+    except ImportError:
+        return shutil.which("rerun")
+    exe = os.path.join(os.path.dirname(rerun_cli.__file__), "rerun")
+    return exe if os.access(exe, os.X_OK) else shutil.which("rerun")
+
+
+def viewer_url(web_port: int, grpc_url: str, host: str = "127.0.0.1") -> str:
+    """The address to open in a browser: the web viewer, told where the gRPC server is."""
+    return f"http://{host}:{web_port}/?url={urllib.parse.quote(grpc_url, safe=':/')}"
+
+
+@dataclass
+class Outputs:
+    """The recording and whatever must be closed with it."""
+
+    rec: object
+    closers: list = field(default_factory=list)
+    url: str | None = None
+
+    def close(self, log) -> None:
+        """Flush everything to the sinks, then close them (completing the .rrd file)."""
+        try:
+            # Bounded: an unreachable remote viewer must not hold up the exit.
+            self.rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+        except Exception as e:
+            log.warning("rerun flush incomplete: %s", e)
+        finally:
+            self.rec.disconnect()
+            for close in self.closers:
+                close()
+
+
+def open_outputs(args, log) -> Outputs:
+    """Create the recording and its sinks for the chosen mode (plus a file sink with --rrd)."""
+    import rerun as rr
+
+    from . import layout
+    from .webproxy import WebViewerProxy
+
+    rec = rr.RecordingStream("imubus", make_default=False)
+    sinks, out = [], Outputs(rec)
+    if args.rrd:
+        sinks.append(rr.FileSink(args.rrd))
+    mode = args.mode
+    if mode == "spawn" and not has_display():
+        print("no display (DISPLAY and WAYLAND_DISPLAY are unset): serving the web viewer instead", flush=True)
+        log.warning("no display: falling back from spawn to web mode")
+        mode = "web"
+    if mode == "spawn":
+        rr.spawn(port=args.grpc_port, connect=False, executable_path=viewer_executable(), recording=rec)
+        sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{args.grpc_port}/proxy"))
+    elif mode == "grpc":
+        sinks.append(rr.GrpcSink(args.connect))
+    elif mode == "web":
+        server = rr.GrpcServerSink(bind_ip=args.bind, port=args.grpc_port)
+        sinks.append(server)
+    rec.set_sinks(*sinks, default_blueprint=layout.blueprint())
+    if mode == "web":
+        host = "127.0.0.1" if args.bind in ("0.0.0.0", "::") else args.bind
+        grpc_url = f"rerun+http://{host}:{args.grpc_port}/proxy"
+        upstream = free_port()
+        rr.serve_web_viewer(web_port=upstream, open_browser=False, connect_to=grpc_url)
+        proxy = WebViewerProxy(args.bind, args.web_port, upstream, args.grpc_port).start()
+        out.closers.append(proxy.close)
+        out.url = viewer_url(proxy.port, grpc_url, host)
+        print(f"open {out.url} in a browser"
+              + (" (from another machine, use this host's address instead of 127.0.0.1)" if host != args.bind else ""),
+              flush=True)
+    log.info("rerun mode %s%s", mode, f", also writing {args.rrd}" if args.rrd else "")
+    return out
+
+
+class Dispatcher:
+    """Decodes queued samples by key and payload kind and hands them to the rerun mapping (one thread)."""
+
+    def __init__(self, svc: Service, rec):
+        from . import layout
+        from .to_rerun import RerunMapper
+
+        self.svc, self.rec, self._layout = svc, rec, layout
+        self.mapper = RerunMapper(rec)
+
+    def handle(self, key: str, payload: bytes) -> None:
+        """One Zenoh sample: dispatch it, counting and logging anything unusable."""
+        svc = self.svc
+        try:
+            device, kind, name = keys.parse(key)
+        except ValueError as e:
+            svc.drop("bad_key", str(e))
+            return
+        if device != svc.device:
+            svc.count("ignored_other_device")
+            return
+        if kind == "status":
+            self._status(name or "?", payload)
+        elif kind in _KINDS:
+            self._batch(kind, name, payload)
+        else:
+            svc.count("ignored_key")
+
+    def _status(self, service: str, payload: bytes) -> None:
+        try:
+            report = json.loads(bytes(payload))
+        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+            self.svc.drop("bad_json", f"status of {service}: {e}")
+            return
+        if not isinstance(report, dict):
+            self.svc.drop("bad_json", f"status of {service} is not a JSON object")
+            return
+        self.mapper.status(service, report)
+        self.svc.count("status_reports")
+
+    def _batch(self, kind: str, name: str | None, payload: bytes) -> None:
+        svc, m = self.svc, self.mapper
+        try:
+            _, batch = codec.decode(payload, expected=_KINDS[kind])
+        except codec.CodecError as e:
+            svc.drop("decode", f"{kind}{'/' + name if name else ''}: {e}")
+            return
+        before = (len(m.algorithms), m.has_truth)
+        skipped = 0
+        if kind == "raw":
+            written = m.raw(batch)
+        elif kind == "calibrated":
+            written = m.calibrated(batch)
+        elif kind == "attitude":
+            if name is None:
+                svc.drop("bad_key", "attitude key without an algorithm name")
+                return
+            written, skipped = m.attitude(name, batch)
+        else:
+            written, skipped = m.truth(batch)
+        if skipped:
+            svc.drop("nonfinite", f"{kind}{'/' + name if name else ''}: {skipped} samples with a non-finite quaternion",
+                     skipped)
+        svc.count(f"{kind}_samples", written)
+        if len(batch):
+            svc.observe_latency(batch["t_host_ns"].astype(np.int64))
+        if (len(m.algorithms), m.has_truth) != before:
+            # A new stream: extend the layout with its views.
+            self.rec.send_blueprint(self._layout.blueprint(m.algorithms, m.has_truth))
+
+
+def _work(q: queue.Queue, dispatcher: Dispatcher, svc: Service) -> None:
+    while True:
+        item = q.get()
+        if item is None:
+            return
+        try:
+            dispatcher.handle(*item)
+        except Exception as e:  # one bad batch must not end the drawing
+            svc.drop("render", f"{type(e).__name__}: {e}")
+
+
+def main(argv=None) -> int:
+    """Run imubus-viz; returns the exit code (0 on a clean stop)."""
+    from .privacy import disable_rerun_analytics
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.mode == "save" and not args.rrd:
+        parser.error("--mode save needs --rrd PATH")
+    if args.queue_size < 1:
+        parser.error("--queue-size must be at least 1")
+    disable_rerun_analytics()  # before rerun starts anything, see privacy.py
+    with Service("viz", args) as svc:
+        try:
+            out = open_outputs(args, svc.log)
+        except Exception as e:
+            svc.log.error("cannot start rerun: %s", e)
+            return 1
+        svc.detail = {"mode": args.mode, "rrd": args.rrd, "url": out.url}
+        q: queue.Queue = queue.Queue(maxsize=args.queue_size)
+        worker = threading.Thread(target=_work, args=(q, Dispatcher(svc, out.rec), svc), name="viz-worker")
+        worker.start()
+
+        def on_sample(sample) -> None:
+            try:
+                q.put_nowait((str(sample.key_expr), sample.payload.to_bytes()))
+            except queue.Full:
+                svc.drop("queue_full", f"drawing falls behind; queue of {args.queue_size} batches is full")
+
+        sub = svc.session.declare_subscriber(keys.ALL, on_sample)
+        try:
+            svc.state = "running"
+            svc.wait()
+        finally:
+            sub.undeclare()
+            q.put(None)
+            worker.join(timeout=10)
+            out.close(svc.log)
+    return 0
