@@ -176,6 +176,9 @@ def _stop(children: list[tuple[str, subprocess.Popen]]) -> dict[str, int]:
 
 def run(args: argparse.Namespace) -> int:
     """Start the pipeline, report where to look, stop it cleanly; 0 when every service stopped cleanly."""
+    if args.viz == "save" and not args.rrd:
+        print("imubus up: --viz save needs --rrd PATH", file=sys.stderr)
+        return 2
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

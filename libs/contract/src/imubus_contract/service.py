@@ -66,7 +66,10 @@ class Service:
     def __enter__(self) -> "Service":
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: self.stop_event.set())
-        self.session = session.open_session(self.args)
+        try:
+            self.session = session.open_session(self.args)
+        except (zenoh.ZError, ValueError) as e:
+            raise SystemExit(f"imubus-{self.name}: cannot open the Zenoh session: {e}") from None
         self._token = self.session.liveliness().declare_token(keys.alive(self.device, self.name))
         self._status_pub = self.session.declare_publisher(keys.status(self.device, self.name))
         self._thread = threading.Thread(target=self._report_loop, name=f"{self.name}-status", daemon=True)
