@@ -1,0 +1,291 @@
+"""End-to-end latency of the imubus pipeline against bare Zenoh hops, measured in one run.
+
+  python bench/latency.py [--rate 200] [--seconds 10] [--batch 1]
+
+Chain "pipeline": acquire (simulator) -> calibrate -> fuse, each a real process, and this script
+subscribed to imu/<device>/attitude/starlino. Chain "bare": bench/zenoh_hop.py as a source and two
+pass-through relays, and this script subscribed to the last relay's key. Both chains make three
+Zenoh hops, run one after the other on loopback as peers with multicast off, meeting at a
+rendezvous this script's own session listens on. Latency of a sample = time.time_ns() on arrival
+here - its t_host_ns. The first --warmup seconds of data are discarded.
+"""
+
+import argparse
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from imubus_contract import codec, keys, messages, session
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import zenoh_hop  # noqa: E402  (the bench's own helper script, next to this file)
+
+HOP_SCRIPT = Path(zenoh_hop.__file__).resolve()
+STOP_TIMEOUT_S = 10.0  # after SIGINT, a child gets this long before it is aborted
+
+
+def log(message: str) -> None:
+    """A progress line on stderr."""
+    print(f"[bench {time.strftime('%H:%M:%S')}] {message}", file=sys.stderr, flush=True)
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that is free right now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Collector:
+    """Zenoh callback storing (arrival ns, seq, latency ns) of every sample it decodes."""
+
+    def __init__(self, decode):
+        self._decode = decode  # payload bytes -> records with "seq" and "t_host_ns"
+        self._lock = threading.Lock()
+        self._chunks: list[tuple[int, np.ndarray, np.ndarray]] = []
+        self.errors = 0
+        self.first = threading.Event()
+
+    def __call__(self, sample) -> None:
+        now = time.time_ns()  # before decoding, so decoding is not counted as transport
+        try:
+            records = self._decode(sample.payload.to_bytes())
+        except ValueError:  # codec.CodecError is a ValueError
+            self.errors += 1
+            return
+        with self._lock:
+            self._chunks.append((now, records["seq"].astype(np.int64), now - records["t_host_ns"]))
+        self.first.set()
+
+    def first_arrival_ns(self) -> int:
+        with self._lock:
+            return self._chunks[0][0]
+
+    def window(self, start_ns: int, end_ns: int) -> tuple[np.ndarray, np.ndarray]:
+        """(seq, latency ns) of the samples that arrived in [start_ns, end_ns)."""
+        with self._lock:
+            chosen = [(s, lat) for t, s, lat in self._chunks if start_ns <= t < end_ns]
+        if not chosen:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        return np.concatenate([s for s, _ in chosen]), np.concatenate([lat for _, lat in chosen])
+
+
+@dataclass
+class Result:
+    name: str
+    samples: int = 0
+    lost: int = 0
+    p50_ms: float = float("nan")
+    p99_ms: float = float("nan")
+    max_ms: float = float("nan")
+    error: str | None = None
+
+    @classmethod
+    def of(cls, name: str, seq: np.ndarray, lat_ns: np.ndarray) -> "Result":
+        if lat_ns.size == 0:
+            return cls(name, error="no samples in the measurement window")
+        ms = lat_ns / 1e6
+        p50, p99 = np.percentile(ms, [50, 99])
+        lost = int(seq.max() - seq.min() + 1 - np.unique(seq).size)
+        return cls(name, int(ms.size), lost, float(p50), float(p99), float(ms.max()))
+
+
+@dataclass
+class Processes:
+    """Child processes with their logs; stop() always leaves none behind."""
+
+    log_dir: Path
+    children: list[tuple[str, subprocess.Popen, Path]] = field(default_factory=list)
+
+    def start(self, name: str, argv: list[str]) -> None:
+        path = self.log_dir / f"{name}.log"
+        env = {k: v for k, v in os.environ.items() if not k.startswith("IMUBUS_")}  # flags say it all
+        env["PYTHONUNBUFFERED"] = "1"
+        env["PYTHONFAULTHANDLER"] = "1"  # SIGABRT on a stuck child dumps its threads into its log
+        with open(path, "wb") as out:
+            proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
+                                    env=env, start_new_session=True)
+        self.children.append((name, proc, path))
+
+    def dead(self) -> list[str]:
+        """Names and exit codes of children that have exited."""
+        return [f"{name} (exit {p.returncode})" for name, p, _ in self.children if p.poll() is not None]
+
+    def stop(self) -> dict[str, int]:
+        """SIGINT every child, wait, then SIGABRT and SIGKILL whatever still runs; the exit codes."""
+        for _, p, _ in self.children:
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        deadline = time.monotonic() + STOP_TIMEOUT_S
+        codes = {}
+        for name, p, _ in self.children:
+            try:
+                codes[name] = p.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                log(f"{name} did not stop within {STOP_TIMEOUT_S:.0f} s after SIGINT: aborted")
+                p.send_signal(signal.SIGABRT)
+                try:
+                    codes[name] = p.wait(timeout=2.0)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    codes[name] = p.wait()
+        return codes
+
+    def tails(self, lines: int = 15) -> str:
+        """The last lines of every child's log."""
+        parts = []
+        for name, _, path in self.children:
+            text = path.read_text(errors="replace").splitlines()[-lines:]
+            parts.append(f"--- {name} ({path.name}) ---\n" + "\n".join(text))
+        return "\n".join(parts)
+
+
+def pipeline_commands(args, zenoh_flags: list[str]) -> tuple[str, list[tuple[str, list[str]]], object]:
+    """(key to subscribe, [(name, argv)], payload decoder) of the imubus pipeline."""
+    py, common = sys.executable, ["--device", args.device, *zenoh_flags]
+    cmds = [
+        ("acquire", [py, "-m", "imubus_acquire", "--source", "sim", "--rate", str(args.rate),
+                     "--batch", str(args.batch), *common]),
+        ("calibrate", [py, "-m", "imubus_calibrate", "--profile", "acc_gyro", *common]),
+        ("fuse", [py, "-m", "imubus_fuse", "--algorithm", "starlino", *common]),
+    ]
+
+    def decode(payload: bytes) -> np.ndarray:
+        return codec.decode(payload, messages.Kind.ATTITUDE)[1]
+
+    return keys.attitude(args.device, "starlino"), cmds, decode
+
+
+def bare_commands(args, zenoh_flags: list[str]) -> tuple[str, list[tuple[str, list[str]]], object]:
+    """(key to subscribe, [(name, argv)], payload decoder) of the bare Zenoh chain."""
+    hop = [sys.executable, str(HOP_SCRIPT)]
+    key = [f"bench/{args.device}/hop{i}" for i in range(3)]
+    cmds = [
+        ("source", [*hop, "source", "--key", key[0], "--rate", str(args.rate), "--batch", str(args.batch),
+                    *zenoh_flags]),
+        ("relay1", [*hop, "relay", "--sub", key[0], "--pub", key[1], *zenoh_flags]),
+        ("relay2", [*hop, "relay", "--sub", key[1], "--pub", key[2], *zenoh_flags]),
+    ]
+    return key[2], cmds, zenoh_hop.decode
+
+
+def measure(name: str, build, args) -> Result:
+    """Run one chain against a fresh rendezvous session of this script; the result."""
+    rendezvous = f"tcp/127.0.0.1:{free_port()}"
+    zs = session.open_session(argparse.Namespace(zenoh_mode="peer", zenoh_connect="none",
+                                                 zenoh_listen=rendezvous, zenoh_multicast=None,
+                                                 zenoh_config=None))
+    try:
+        flags = session.zenoh_argv("peer", connect=[rendezvous], listen=["tcp/127.0.0.1:0"])
+        key, cmds, decode = build(args, flags)
+        collector = Collector(decode)
+        sub = zs.declare_subscriber(key, collector)
+        try:
+            log(f"{name}: starting {', '.join(n for n, _ in cmds)} (rendezvous {rendezvous}, key {key})")
+            with tempfile.TemporaryDirectory(prefix=f"imubus-bench-{name}-") as tmp:
+                window = run_chain(name, cmds, collector, Processes(Path(tmp)), args)
+        finally:
+            sub.undeclare()
+    finally:
+        zs.close()
+    if isinstance(window, str):
+        return Result(name, error=window)
+    if collector.errors:
+        log(f"{name}: {collector.errors} payloads failed to decode")
+    result = Result.of(name, *collector.window(*window))
+    log(f"{name}: {result.samples} samples measured")
+    return result
+
+
+def run_chain(name: str, cmds, collector: Collector, procs: Processes, args) -> tuple[int, int] | str:
+    """Start the chain, wait for data, let it run, stop it; the measurement window (ns) or why it failed."""
+    try:
+        for proc_name, argv in cmds:
+            procs.start(proc_name, argv)
+        deadline = time.monotonic() + args.startup_timeout
+        while not collector.first.wait(0.1):
+            if procs.dead() or time.monotonic() > deadline:
+                why = f"exited: {', '.join(procs.dead())}" if procs.dead() else \
+                    f"no data within {args.startup_timeout:g} s"
+                log(f"{name}: {why}\n{procs.tails()}")
+                return why
+        start_ns = collector.first_arrival_ns() + int(args.warmup * 1e9)
+        end_ns = start_ns + int(args.seconds * 1e9)
+        log(f"{name}: data flowing; discarding {args.warmup:g} s, then measuring {args.seconds:g} s")
+        while time.time_ns() < end_ns:
+            if procs.dead():
+                why = f"exited while measuring: {', '.join(procs.dead())}"
+                log(f"{name}: {why}\n{procs.tails()}")
+                return why
+            time.sleep(0.1)
+        return start_ns, end_ns
+    finally:
+        unclean = {n: c for n, c in procs.stop().items() if c != 0}
+        if unclean:
+            log(f"{name}: unclean exit {unclean}\n{procs.tails()}")
+
+
+def table(results: list[Result], args) -> str:
+    """The results as a small text table, with the pipeline/bare ratios when both ran."""
+    expected = round(args.rate * args.seconds)
+    lines = [f"rate {args.rate:g} Hz, batch {args.batch}, {args.seconds:g} s measured after {args.warmup:g} s "
+             f"warm-up (about {expected} samples expected), 3 Zenoh hops each",
+             f"{'chain':<10}{'samples':>9}{'lost':>6}{'p50 ms':>10}{'p99 ms':>10}{'max ms':>10}"]
+    for r in results:
+        if r.error:
+            lines.append(f"{r.name:<10}  failed: {r.error}")
+        else:
+            lines.append(f"{r.name:<10}{r.samples:>9}{r.lost:>6}{r.p50_ms:>10.3f}{r.p99_ms:>10.3f}{r.max_ms:>10.3f}")
+    by_name = {r.name: r for r in results if not r.error}
+    if {"pipeline", "bare"} <= by_name.keys():
+        pipe, bare = by_name["pipeline"], by_name["bare"]
+        lines.append(f"{'ratio':<10}{'':>9}{'':>6}{pipe.p50_ms / bare.p50_ms:>9.2f}x{pipe.p99_ms / bare.p99_ms:>9.2f}x"
+                     f"{'':>10}  (pipeline / bare)")
+    return "\n".join(lines)
+
+
+def make_parser() -> argparse.ArgumentParser:
+    """The benchmark's command line."""
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--rate", type=float, default=200.0, metavar="HZ", help="sample rate of both sources")
+    p.add_argument("--seconds", type=float, default=10.0, help="measurement time per chain, after the warm-up")
+    p.add_argument("--batch", type=int, default=1, metavar="N", help="samples per published payload")
+    p.add_argument("--warmup", type=float, default=1.0, metavar="SECONDS",
+                   help="data discarded after the first sample arrives")
+    p.add_argument("--startup-timeout", type=float, default=30.0, metavar="SECONDS",
+                   help="give up on a chain if no data arrives within this time")
+    p.add_argument("--device", default="bench", help="device name of the pipeline run")
+    p.add_argument("--only", choices=["pipeline", "bare"], help="run one chain only; both when not given")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the chains one after the other, print the table; 1 if a chain failed."""
+    parser = make_parser()
+    args = parser.parse_args(argv)
+    if not (args.rate > 0 and args.seconds > 0 and args.batch >= 1 and args.warmup >= 0):
+        parser.error("--rate and --seconds must be > 0, --batch >= 1, --warmup >= 0")
+    try:
+        keys.check_name(args.device, "device")
+    except ValueError as e:
+        parser.error(str(e))
+    # SIGTERM unwinds like Ctrl-C, so the children are stopped on the way out.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
+    chains = [("pipeline", pipeline_commands), ("bare", bare_commands)]
+    results = [measure(name, build, args) for name, build in chains if args.only in (None, name)]
+    print(table(results, args))
+    return 1 if any(r.error for r in results) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

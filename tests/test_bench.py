@@ -1,0 +1,38 @@
+"""The latency benchmark runs both chains end to end and reports every sample, none lost."""
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+
+import zenoh_hop  # noqa: E402
+
+
+def test_hop_payload_round_trip_and_bad_size():
+    records = np.zeros(3, dtype=zenoh_hop.STAMP)
+    records["seq"], records["t_host_ns"] = [4, 5, 6], 123
+    assert np.array_equal(zenoh_hop.decode(records.tobytes()), records)
+    with pytest.raises(ValueError):
+        zenoh_hop.decode(b"\0" * 15)  # not a whole number of 16-byte records
+
+
+def test_latency_bench_short_run():
+    run = subprocess.run([sys.executable, str(ROOT / "bench" / "latency.py"), "--rate", "200", "--seconds", "1",
+                          "--warmup", "0.5", "--device", "benchtest"],
+                         capture_output=True, text=True, timeout=90)
+    assert run.returncode == 0, run.stderr[-3000:]
+    rows = {m.group(1): m.groups()[1:] for m in
+            re.finditer(r"^(pipeline|bare)\s+(\d+)\s+(\d+)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)$", run.stdout, re.M)}
+    assert set(rows) == {"pipeline", "bare"}, run.stdout
+    for name, (samples, lost, p50, p99, peak) in rows.items():
+        assert 150 <= int(samples) <= 250, f"{name}: about 200 samples in 1 s at 200 Hz"
+        assert int(lost) == 0, name
+        assert 0 < float(p50) <= float(p99) <= float(peak), name
+    assert re.search(r"^ratio\s+[\d.]+x\s+[\d.]+x", run.stdout, re.M)
+    assert "unclean exit" not in run.stderr and "did not stop" not in run.stderr
