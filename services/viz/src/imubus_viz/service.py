@@ -1,7 +1,9 @@
 """The viz service: subscribes to imu/** and draws every stream of its device in rerun.
 
 Zenoh callbacks only enqueue (key, payload) on a bounded queue; one worker thread decodes and
-does every rerun call, so the recording is only ever touched from one thread.
+does every rerun call, so the recording is only ever touched from one thread. The worker gathers
+the batches of each stream for a short period and sends them to rerun together: rerun's cost
+(and the .rrd's size) is per call, and single-sample batches at 200 Hz would make both explode.
 """
 
 import json
@@ -10,6 +12,7 @@ import queue
 import shutil
 import socket
 import threading
+import time
 import urllib.parse
 from dataclasses import dataclass, field
 
@@ -23,6 +26,7 @@ DEFAULT_GRPC_PORT = 9876
 DEFAULT_WEB_PORT = 9090
 DEFAULT_CONNECT = f"rerun+http://127.0.0.1:{DEFAULT_GRPC_PORT}/proxy"
 FLUSH_TIMEOUT_S = 2.0
+GATHER_S = 0.1  # how long batches of one stream are gathered before they go to rerun
 _KINDS = {"raw": messages.Kind.RAW, "calibrated": messages.Kind.CALIBRATED,
           "attitude": messages.Kind.ATTITUDE, "truth": messages.Kind.TRUTH}
 
@@ -145,6 +149,7 @@ class Dispatcher:
 
         self.svc, self.rec, self._layout = svc, rec, layout
         self.mapper = RerunMapper(rec)
+        self._pending: dict[tuple[str, str | None], list[np.ndarray]] = {}
 
     def handle(self, key: str, payload: bytes) -> None:
         """One Zenoh sample: dispatch it, counting and logging anything unusable."""
@@ -177,12 +182,27 @@ class Dispatcher:
         self.svc.count("status_reports")
 
     def _batch(self, kind: str, name: str | None, payload: bytes) -> None:
-        svc, m = self.svc, self.mapper
         try:
             _, batch = codec.decode(payload, expected=_KINDS[kind])
         except codec.CodecError as e:
-            svc.drop("decode", f"{kind}{'/' + name if name else ''}: {e}")
+            self.svc.drop("decode", f"{kind}{'/' + name if name else ''}: {e}")
             return
+        if kind == "attitude" and name is None:
+            self.svc.drop("bad_key", "attitude key without an algorithm name")
+            return
+        self._pending.setdefault((kind, name), []).append(batch)
+
+    def flush(self) -> None:
+        """Send the gathered batches of every stream to rerun, one call per stream."""
+        pending, self._pending = self._pending, {}
+        for (kind, name), batches in pending.items():
+            try:
+                self._draw(kind, name, np.concatenate(batches))
+            except Exception as e:  # one bad stream must not end the drawing
+                self.svc.drop("render", f"{kind}: {type(e).__name__}: {e}")
+
+    def _draw(self, kind: str, name: str | None, batch: np.ndarray) -> None:
+        svc, m = self.svc, self.mapper
         before = (len(m.algorithms), m.has_truth)
         skipped = 0
         if kind == "raw":
@@ -190,9 +210,6 @@ class Dispatcher:
         elif kind == "calibrated":
             written = m.calibrated(batch)
         elif kind == "attitude":
-            if name is None:
-                svc.drop("bad_key", "attitude key without an algorithm name")
-                return
             written, skipped = m.attitude(name, batch)
         else:
             written, skipped = m.truth(batch)
@@ -208,14 +225,23 @@ class Dispatcher:
 
 
 def _work(q: queue.Queue, dispatcher: Dispatcher, svc: Service) -> None:
+    deadline = time.monotonic() + GATHER_S
     while True:
-        item = q.get()
-        if item is None:
-            return
         try:
-            dispatcher.handle(*item)
-        except Exception as e:  # one bad batch must not end the drawing
-            svc.drop("render", f"{type(e).__name__}: {e}")
+            item = q.get(timeout=max(0.0, deadline - time.monotonic()))
+        except queue.Empty:
+            item = ()
+        if item is None:
+            dispatcher.flush()
+            return
+        if item:
+            try:
+                dispatcher.handle(*item)
+            except Exception as e:  # one bad sample must not end the drawing
+                svc.drop("render", f"{type(e).__name__}: {e}")
+        if time.monotonic() >= deadline:
+            dispatcher.flush()
+            deadline = time.monotonic() + GATHER_S
 
 
 def main(argv=None) -> int:
