@@ -1,5 +1,6 @@
 """End to end: `imubus up` on the simulator, real processes and sessions, fused attitude vs truth."""
 
+import re
 import subprocess
 import sys
 import threading
@@ -82,7 +83,9 @@ def test_pipeline_follows_the_truth_and_stops_cleanly(tmp_path):
           f"overall p95 {np.percentile(err, 95):.2f}°")
     assert p95 < REST_SLOW_P95_DEG and worst < REST_SLOW_MAX_DEG
 
+    # Nothing acquire produced was lost on the way to the viewer's file.
+    published = int(re.search(r"acquire: stopped: \{'samples_published': (\d+)", proc.stderr).group(1))
     from imubus_viz.rrd import summary
-    entities = summary(rrd)
-    for prefix in ("raw", "calibrated", "attitude/starlino", "truth"):
-        assert any(e.lstrip("/").startswith(prefix) for e in entities), (prefix, sorted(entities))
+    rows = summary(rrd)
+    for entity in ("raw/AdcRx", "calibrated/acc/x", "attitude/starlino/pose", "truth/pose"):
+        assert rows.get(entity) == published, (entity, rows.get(entity), published)

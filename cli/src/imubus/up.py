@@ -174,6 +174,54 @@ def _stop(children: list[tuple[str, subprocess.Popen]]) -> dict[str, int]:
     return codes
 
 
+def _await(condition, timeout_s: float, stop: threading.Event, children) -> None:
+    """Wait until condition() holds, the timeout passes, a stop is asked for or a child dies."""
+    deadline = time.monotonic() + timeout_s
+    while not condition() and time.monotonic() < deadline and not stop.is_set():
+        if any(p.poll() is not None for _, p in children):
+            return
+        stop.wait(0.05)
+
+
+def _start(procs, monitor: Monitor, stop: threading.Event, children: list) -> None:
+    """Start the consumers first and the source once they are all subscribed, so nothing is missed."""
+    consumers = {name for name, _ in procs if name != "acquire"}
+    for name, argv in reversed(procs):
+        if name == "acquire":
+            _await(lambda: consumers <= monitor.alive, START_TIMEOUT_S, stop, children)
+        children.insert(0, (name, subprocess.Popen(argv, preexec_fn=_die_with_parent)))
+
+
+def _supervise(args, names: list[str], monitor: Monitor, stop: threading.Event, children, started: float) -> str | None:
+    """Report progress until a stop, --duration, or a failure; returns what failed, if anything."""
+    announced = False
+    next_print = started + args.print_period
+    while not stop.is_set():
+        dead = next((n for n, p in children if p.poll() is not None), None)
+        if dead:
+            print(f"imubus up: {dead} exited with code {dict(children)[dead].returncode}; stopping", file=sys.stderr)
+            return dead
+        now = time.monotonic()
+        if not announced and set(names) <= monitor.alive:
+            announced = True
+            print(f"imubus up: {', '.join(names)} running on device {args.device!r} "
+                  f"(zenoh rendezvous tcp/127.0.0.1:{args.port}) after {now - started:.1f} s", flush=True)
+            if args.rrd:
+                print(f"imubus up: recording to {os.path.abspath(args.rrd)}", flush=True)
+            print("imubus up: Ctrl-C stops everything", flush=True)
+        elif not announced and now - started > START_TIMEOUT_S:
+            missing = ", ".join(sorted(set(names) - monitor.alive))
+            print(f"imubus up: {missing} not up after {START_TIMEOUT_S:.0f} s; stopping", file=sys.stderr)
+            return missing
+        if args.print_period > 0 and now >= next_print:
+            next_print = now + args.print_period
+            print(f"imubus up: {monitor.line()}", flush=True)
+        if args.duration is not None and now - started >= args.duration:
+            return None
+        stop.wait(0.1)
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
     """Start the pipeline, report where to look, stop it cleanly; 0 when every service stopped cleanly."""
     if args.viz == "save" and not args.rrd:
@@ -184,41 +232,13 @@ def run(args: argparse.Namespace) -> int:
         signal.signal(sig, lambda *_: stop.set())
     rendezvous = _open_rendezvous(args.port)
     monitor = Monitor(rendezvous, args.device, args.algorithm)
+    procs = plan(args)
     children: list[tuple[str, subprocess.Popen]] = []
+    started = time.monotonic()
     failed = None
     try:
-        for name, argv in plan(args):
-            children.append((name, subprocess.Popen(argv, preexec_fn=_die_with_parent)))
-        expected = {name for name, _ in children}
-        deadline = time.monotonic() + START_TIMEOUT_S
-        started = time.monotonic()
-        announced = False
-        next_print = started + args.print_period
-        while not stop.is_set():
-            failed = next((n for n, p in children if p.poll() is not None), None)
-            if failed:
-                print(f"imubus up: {failed} exited with code {dict(children)[failed].returncode}; stopping",
-                      file=sys.stderr)
-                break
-            now = time.monotonic()
-            if not announced and expected <= monitor.alive:
-                announced = True
-                print(f"imubus up: {', '.join(expected)} running on device {args.device!r} "
-                      f"(zenoh rendezvous tcp/127.0.0.1:{args.port}) after {now - started:.1f} s", flush=True)
-                if args.rrd:
-                    print(f"imubus up: recording to {os.path.abspath(args.rrd)}", flush=True)
-                print("imubus up: Ctrl-C stops everything", flush=True)
-            elif not announced and now > deadline:
-                missing = ", ".join(sorted(expected - monitor.alive))
-                print(f"imubus up: {missing} not up after {START_TIMEOUT_S:.0f} s; stopping", file=sys.stderr)
-                failed = missing
-                break
-            if args.print_period > 0 and now >= next_print:
-                next_print = now + args.print_period
-                print(f"imubus up: {monitor.line()}", flush=True)
-            if args.duration is not None and now - started >= args.duration:
-                break
-            stop.wait(0.1)
+        _start(procs, monitor, stop, children)
+        failed = _supervise(args, [n for n, _ in procs], monitor, stop, children, started)
     finally:
         codes = _stop(children)
         monitor.close()

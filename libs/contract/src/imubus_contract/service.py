@@ -70,15 +70,22 @@ class Service:
             self.session = session.open_session(self.args)
         except (zenoh.ZError, ValueError) as e:
             raise SystemExit(f"imubus-{self.name}: cannot open the Zenoh session: {e}") from None
-        self._token = self.session.liveliness().declare_token(keys.alive(self.device, self.name))
+        self._token = None
         self._status_pub = self.session.declare_publisher(keys.status(self.device, self.name))
         self._thread = threading.Thread(target=self._report_loop, name=f"{self.name}-status", daemon=True)
         self._thread.start()
         self.log.info("started on device %r (zenoh id %s)", self.device, self.session.zid())
         return self
 
+    def ready(self) -> None:
+        """Declare the service running: its liveliness token tells others its subscriptions are in place."""
+        self.state = "running"
+        if self._token is None:
+            self._token = self.session.liveliness().declare_token(keys.alive(self.device, self.name))
+
     def wait(self) -> None:
-        """Block until SIGINT/SIGTERM, stop() or --duration elapses."""
+        """Mark the service ready, then block until SIGINT/SIGTERM, stop() or --duration elapses."""
+        self.ready()
         self.stop_event.wait(self.args.duration)
         self.stop_event.set()
 
@@ -93,7 +100,8 @@ class Service:
         self.state = "stopped"
         try:
             self._publish_status()
-            self._token.undeclare()
+            if self._token is not None:
+                self._token.undeclare()
         finally:
             self.session.close()  # a process that exits without closing its session can hang
         self.log.info("stopped: %s", dict(self.counters))

@@ -60,6 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="where samples come from; sim: a simulated Acc_Gyro board (LIS331AL + LPR550AL, "
                         "10-bit ADC) moving through a scripted 60 s motion that repeats")
     p.add_argument("--batch", type=_positive_int, default=1, metavar="N", help="samples per published message")
+    p.add_argument("--wait-subscriber", type=float, default=5.0, metavar="SECONDS",
+                   help="hold the first sample until a subscriber to the raw key appears, at most this long")
     p.add_argument("--record-csv", metavar="FILE",
                    help="offline: write --duration seconds of samples to FILE as fast as possible, without "
                         "Zenoh; columns t,AdcRx,AdcRy,AdcRz,AdcGyroXZ,AdcGyroYZ,qw,qx,qy,qz (t in s from 0, "
@@ -84,6 +86,18 @@ def make_simulator(args: argparse.Namespace) -> Simulator:
     return Simulator(args.rate, args.seed, params)
 
 
+def _await_subscriber(svc: Service, pub: zenoh.Publisher, timeout_s: float) -> None:
+    """Hold the first sample until someone subscribes (up to timeout_s), so a pipeline starts complete."""
+    deadline = time.monotonic() + timeout_s
+    if not pub.matching_status.matching:
+        svc.log.info("waiting up to %g s for a subscriber on %s", timeout_s, pub.key_expr)
+    while not pub.matching_status.matching and time.monotonic() < deadline:
+        if svc.stop_event.wait(0.01):
+            return
+    if not pub.matching_status.matching:
+        svc.log.info("no subscriber on %s yet; publishing anyway", pub.key_expr)
+
+
 def publish_sim(svc: Service, sim: Simulator, batch: int) -> None:
     """Publish the simulator's batches on an absolute schedule until stopped or --duration has elapsed."""
     # Blocking congestion control: a slow link delays samples rather than dropping them.
@@ -92,7 +106,8 @@ def publish_sim(svc: Service, sim: Simulator, batch: int) -> None:
     truth_pub = svc.session.declare_publisher(keys.truth(svc.device), **options)
     svc.detail = {"source": "sim", "rate_hz": sim.rate_hz, "batch": batch, "samples_published": 0,
                   "behind_schedule": 0, "max_late_ms": 0.0}
-    svc.state = "running"
+    svc.ready()
+    _await_subscriber(svc, raw_pub, svc.args.wait_subscriber)
     schedule = Schedule(batch / sim.rate_hz, time.monotonic())
     end = math.inf if svc.args.duration is None else schedule.start + svc.args.duration
     last_warning = -math.inf

@@ -115,7 +115,6 @@ def run(args: argparse.Namespace, profile: BoardProfile, still: Stillness) -> in
                 svc.drop("internal", f"{type(e).__name__}: {e}", len(raw))
 
         sub = svc.session.declare_subscriber(keys.raw(svc.device), on_raw)
-        svc.state = "running"
         svc.log.info("calibrating %s -> %s with profile %s", keys.raw(svc.device),
                      keys.calibrated(svc.device), profile.name)
         svc.wait()

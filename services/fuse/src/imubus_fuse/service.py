@@ -68,7 +68,6 @@ def serve(args, filters: list[Filter]) -> int:
 
         report()
         sub = svc.session.declare_subscriber(keys.calibrated(svc.device), on_sample)
-        svc.state = "running"
         svc.log.info("fusing %s -> %s", keys.calibrated(svc.device), ", ".join(p.key for p in pipelines))
         try:
             svc.wait()

@@ -274,7 +274,6 @@ def main(argv=None) -> int:
 
         sub = svc.session.declare_subscriber(keys.ALL, on_sample)
         try:
-            svc.state = "running"
             svc.wait()
         finally:
             sub.undeclare()
