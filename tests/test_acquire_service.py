@@ -2,7 +2,6 @@
 
 import json
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -10,37 +9,11 @@ import time
 
 import numpy as np
 import pytest
-import zenoh
 
 from imubus_acquire.service import main
+from conftest import wait_until
 from imubus_contract import codec, csvio, keys, messages
 from imubus_contract.messages import Kind
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(condition, timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while not condition():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(0.02)
-
-
-@pytest.fixture
-def rendezvous():
-    port = free_port()
-    config = zenoh.Config()
-    config.insert_json5("mode", '"peer"')
-    config.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    config.insert_json5("connect/endpoints", "[]")
-    config.insert_json5("scouting/multicast/enabled", "false")
-    session = zenoh.open(config)
-    yield session, f"tcp/127.0.0.1:{port}"
-    session.close()
 
 
 class Collector:
@@ -65,7 +38,7 @@ class Collector:
 
 @pytest.mark.parametrize("rate, batch", [(200.0, 1), (1000.0, 10)])
 def test_publishes_raw_and_truth_at_the_rate_and_stops_on_sigint(rendezvous, rate, batch):
-    session, endpoint = rendezvous
+    session, endpoint = rendezvous.session, rendezvous.endpoint
     device = "acqtest"
     raw = Collector(session, keys.raw(device), Kind.RAW)
     truth = Collector(session, keys.truth(device), Kind.TRUTH)
@@ -78,10 +51,10 @@ def test_publishes_raw_and_truth_at_the_rate_and_stops_on_sigint(rendezvous, rat
          "--status-period", "0.3", "--zenoh-connect", endpoint],
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
-        wait_for(lambda: len(raw.snapshot()[0]) > 0, 15, "the first RAW sample")
+        wait_until(lambda: len(raw.snapshot()[0]) > 0, 15, what="the first RAW sample")
         first = len(raw.snapshot()[0])
         t0 = raw.snapshot()[1][first - 1]
-        wait_for(lambda: raw.snapshot()[1][-1] - t0 >= 1.5, 5, "1.5 s of RAW samples")
+        wait_until(lambda: raw.snapshot()[1][-1] - t0 >= 1.5, 5, what="1.5 s of RAW samples")
         records, arrivals = raw.snapshot()
         window = records[first:]
         elapsed = arrivals[-1] - arrivals[first]
@@ -95,14 +68,14 @@ def test_publishes_raw_and_truth_at_the_rate_and_stops_on_sigint(rendezvous, rat
         assert np.all(np.diff(records["t_sensor_ns"]) == round(1e9 / rate))
         assert np.all(records["flags"] & messages.GYRO_Z_ABSENT)
 
-        wait_for(lambda: truth.snapshot()[0]["seq"].max(initial=0) >= records["seq"][-1], 5, "TRUTH to catch up")
+        wait_until(lambda: truth.snapshot()[0]["seq"].max(initial=0) >= records["seq"][-1], 5, what="TRUTH to catch up")
         truth_records, _ = truth.snapshot()
         assert np.all(np.diff(truth_records["seq"].astype(np.int64)) == 1)
         common = np.intersect1d(records["seq"], truth_records["seq"])
         assert len(common) >= len(records) - 5
         np.testing.assert_allclose(np.linalg.norm(truth_records["q"], axis=1), 1, atol=1e-9)
 
-        wait_for(lambda: any(s["state"] == "running" for s in statuses), 5, "a running status report")
+        wait_until(lambda: any(s["state"] == "running" for s in statuses), 5, what="a running status report")
         status = next(s for s in reversed(statuses) if s["state"] == "running")
         assert status["service"] == "acquire" and status["device"] == device
         assert status["detail"]["source"] == "sim" and status["detail"]["rate_hz"] == rate
@@ -113,7 +86,7 @@ def test_publishes_raw_and_truth_at_the_rate_and_stops_on_sigint(rendezvous, rat
         proc.send_signal(signal.SIGINT)
         _, stderr = proc.communicate(timeout=5)
         assert proc.returncode == 0, stderr
-        wait_for(lambda: statuses[-1]["state"] == "stopped", 3, "the final status report")
+        wait_until(lambda: statuses[-1]["state"] == "stopped", 3, what="the final status report")
     finally:
         if proc.poll() is None:
             proc.kill()

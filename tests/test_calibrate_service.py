@@ -2,7 +2,6 @@
 
 import json
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -10,27 +9,12 @@ import time
 
 import numpy as np
 import pytest
-import zenoh
 
+from conftest import free_port, wait_until
 from imubus_contract import codec, keys, messages
 
 COUNTS_PER_V = 1023 / 3.3
 RATE_HZ = 100.0
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(predicate, timeout=15.0, what="condition"):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.02)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 class Collector:
@@ -62,19 +46,6 @@ def still_raw(seq0: int, n: int, rng, zero_v=(1.245, 1.23), swing_counts=0.0) ->
     return raw
 
 
-@pytest.fixture
-def rendezvous():
-    port = free_port()
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    conf.insert_json5("connect/endpoints", "[]")
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    session = zenoh.open(conf)
-    yield session, f"tcp/127.0.0.1:{port}"
-    session.close()
-
-
 def start_service(endpoint, device, *extra):
     return subprocess.Popen(
         [sys.executable, "-m", "imubus_calibrate", "--device", device, "--zenoh-connect", endpoint,
@@ -94,7 +65,7 @@ def stop_service(proc) -> tuple[int, str]:
 
 
 def test_live_zero_rate_then_calibrated(rendezvous):
-    session, endpoint = rendezvous
+    session, endpoint = rendezvous.session, rendezvous.endpoint
     device = f"caltest{free_port()}"
     calibrated, statuses = Collector(), Collector()
     sub = session.declare_subscriber(
@@ -107,7 +78,7 @@ def test_live_zero_rate_then_calibrated(rendezvous):
     rng = np.random.default_rng(0)
     seq = 0
     try:
-        wait_for(lambda: statuses.snapshot(), what="the first status report")
+        wait_until(lambda: statuses.snapshot(), what="the first status report")
 
         def publish(n=10, **kw):
             nonlocal seq
@@ -123,21 +94,21 @@ def test_live_zero_rate_then_calibrated(rendezvous):
             publish()
             return np.any(calibrated_samples()["calibration_id"] != 0)
 
-        wait_for(progress, what="calibrated samples")
+        wait_until(progress, what="calibrated samples")
         # Malformed payloads are counted, not fatal.
         pub.put(b"not an imubus payload")
         pub.put(codec.encode(messages.Kind.CALIBRATED, messages.empty(messages.Kind.CALIBRATED, 2)))
         before = len(calibrated_samples())
         for _ in range(5):
             publish()
-        wait_for(lambda: len(calibrated_samples()) >= before + 50, what="samples after the bad payloads")
+        wait_until(lambda: len(calibrated_samples()) >= before + 50, what="samples after the bad payloads")
 
         def dropped():
             latest = statuses.snapshot()[-1]
             return (latest["counters"].get("dropped_decode", 0) >= 2
                     and latest["detail"]["zero_rate"] == "calibrated")
 
-        wait_for(dropped, what="the decode drops in the status")
+        wait_until(dropped, what="the decode drops in the status")
     finally:
         code, err = stop_service(proc)
         sub.undeclare()
@@ -170,7 +141,7 @@ def test_live_zero_rate_then_calibrated(rendezvous):
 
 
 def test_live_moving_device_times_out(rendezvous):
-    session, endpoint = rendezvous
+    session, endpoint = rendezvous.session, rendezvous.endpoint
     device = f"caltest{free_port()}"
     statuses = Collector()
     status_sub = session.declare_subscriber(
@@ -180,7 +151,7 @@ def test_live_moving_device_times_out(rendezvous):
     rng = np.random.default_rng(1)
     seq = 0
     try:
-        wait_for(lambda: statuses.snapshot(), what="the first status report")
+        wait_until(lambda: statuses.snapshot(), what="the first status report")
 
         def progress():
             nonlocal seq
@@ -189,7 +160,7 @@ def test_live_moving_device_times_out(rendezvous):
             latest = statuses.snapshot()[-1]["detail"]
             return latest["zero_rate"] == "timed_out"
 
-        wait_for(progress, what="the zero-rate timeout")
+        wait_until(progress, what="the zero-rate timeout")
         assert "gyro XZ std" in statuses.snapshot()[-1]["detail"]["zero_rate_last_reason"]
         assert statuses.snapshot()[-1]["detail"]["calibration_id"] == 0
     finally:

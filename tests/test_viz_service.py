@@ -11,7 +11,7 @@ from imubus_contract import codec, frames, keys
 from imubus_contract.messages import GYRO_Z_ABSENT, Kind, empty
 from imubus_viz import rrd
 
-from conftest import free_port, rendezvous, start_service, stop_service, wait_until  # noqa: F401
+from conftest import free_port, start_service, stop_service, wait_until
 
 DEV = "vizt"
 

@@ -32,14 +32,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--profile", default="acc_gyro", choices=sorted(profiles),
                    help="board profile: ADC, sensitivities, zero levels and channel mapping")
     z = p.add_argument_group("gyro zero rate", "start-up measurement of VzeroRate while the device is still")
-    z.add_argument("--zero-rate-window", type=_positive, default=1.0, metavar="S",
+    z.add_argument("--zero-rate-window", type=_positive, default=Stillness.window_s, metavar="S",
                    help="length of one still window to average, seconds of sensor time")
-    z.add_argument("--zero-rate-timeout", type=_positive, default=30.0, metavar="S",
+    z.add_argument("--zero-rate-timeout", type=_positive, default=Stillness.timeout_s, metavar="S",
                    help="give up after this much sensor time without a still window and keep the "
                         "profile's values (samples stay flagged zero_rate_uncalibrated)")
-    z.add_argument("--still-gyro-std", type=_positive, default=1.0, metavar="DPS",
+    z.add_argument("--still-gyro-std", type=_positive, default=Stillness.gyro_std_dps, metavar="DPS",
                    help="still if each gyro channel's standard deviation is below this, deg/s")
-    z.add_argument("--still-acc-tol", type=_positive, default=0.1, metavar="G",
+    z.add_argument("--still-acc-tol", type=_positive, default=Stillness.acc_tol_g, metavar="G",
                    help="still if every |acc| is within 1 g ± this, g")
     z.add_argument("--skip-zero-rate", action="store_true",
                    help="do not measure; use the profile's datasheet VzeroRate (samples flagged "

@@ -17,7 +17,9 @@ class Stillness:
 
     window_s: float = 1.0  # length of one measurement window
     timeout_s: float = 30.0  # give up after this much sensor time without a still window
-    gyro_std_dps: float = 1.0  # each gyro channel's std must be below this, deg/s
+    # Each gyro channel's std must be below this, deg/s: about 1.2 counts of the 10-bit Acc_Gyro board,
+    # above its quantisation and noise at rest, far below any deliberate motion.
+    gyro_std_dps: float = 2.0
     acc_tol_g: float = 0.1  # every |acc| must be within 1 g ± this, g
 
     def __post_init__(self):
