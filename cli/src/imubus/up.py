@@ -25,6 +25,7 @@ from imubus_contract.frames import roll_pitch_from_up
 from imubus_contract.messages import Kind
 
 SERVICES = ("acquire", "calibrate", "fuse", "viz")
+DEFAULT_ZENOH_PORT = 7447
 START_TIMEOUT_S = 30.0  # a cold Python start of four processes on a small board takes a while
 STOP_TIMEOUT_S = 10.0
 
@@ -36,9 +37,21 @@ def add_parser(commands) -> None:
         description="Start acquire, calibrate, fuse and viz as separate processes talking over Zenoh "
                     "(peers on loopback, multicast off) and stop them all cleanly on Ctrl-C or after "
                     "--duration.", formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--source", choices=["sim"], default="sim", help="where samples come from")
+    p.add_argument("--source", choices=["sim", "serial"], default="sim",
+                   help="where samples come from: sim, the simulated Acc_Gyro board; serial, a device on --port")
     p.add_argument("--rate", type=float, default=200.0, help="simulator sample rate, Hz")
+    serial = p.add_argument_group("serial source")
+    serial.add_argument("--port", metavar="PORT",
+                        help="with --source serial: the serial device or pyserial URL, e.g. /dev/ttyUSB0 "
+                             "(waited for if absent, reopened after an unplug)")
+    serial.add_argument("--baud", type=int, default=115200, help="baud rate")
+    serial.add_argument("--format", default="auto", choices=["auto", "acc_gyro", "csv", "frame", "mavlink"],
+                        help="wire format; auto recognises it from the first bytes (see imubus-acquire --help)")
+    serial.add_argument("--columns", metavar="MAP",
+                        help="csv column map, e.g. ax,ay,az,gx,gy,t_us (see imubus-acquire --help)")
     p.add_argument("--device", default="imu0", help="device name, the <device> in imu/<device>/...")
+    p.add_argument("--profile", default="acc_gyro",
+                   help="board profile calibrate converts the counts with (see imubus-calibrate --help)")
     p.add_argument("--algorithm", default="starlino", help="fusion algorithm of the fuse service")
     p.add_argument("--viz", choices=["auto", "spawn", "web", "save", "none"], default="auto",
                    help="viewer: auto = a local viewer where there is a display, else the web viewer; "
@@ -46,7 +59,8 @@ def add_parser(commands) -> None:
     p.add_argument("--rrd", metavar="PATH", help="also save everything viz receives to this .rrd file")
     p.add_argument("--web-port", type=int, default=9090, help="web viewer HTTP port")
     p.add_argument("--grpc-port", type=int, default=9876, help="rerun gRPC port the web viewer reads from")
-    p.add_argument("--port", type=int, default=7447, help="loopback TCP port of the Zenoh rendezvous")
+    p.add_argument("--zenoh-port", type=int, default=DEFAULT_ZENOH_PORT, metavar="PORT",
+                   help="loopback TCP port of the Zenoh rendezvous")
     p.add_argument("--duration", type=float, metavar="SECONDS", help="stop after this many seconds")
     p.add_argument("--print-period", type=float, default=2.0, metavar="SECONDS",
                    help="how often to print the latest attitude (0: never)")
@@ -65,11 +79,17 @@ def viz_mode(requested: str) -> str:
 def plan(args: argparse.Namespace) -> list[tuple[str, list[str]]]:
     """The (service, argv) of every process to start, in pipeline order."""
     common = ["--device", args.device, "--log-level", args.log_level] + session.zenoh_argv(
-        mode="peer", connect=[f"tcp/127.0.0.1:{args.port}"], listen=["tcp/127.0.0.1:0"])
+        mode="peer", connect=[f"tcp/127.0.0.1:{args.zenoh_port}"], listen=["tcp/127.0.0.1:0"])
     py = [sys.executable, "-m"]
+    if args.source == "serial":
+        source = ["--source", "serial", "--port", args.port, "--baud", str(args.baud), "--format", args.format]
+        if args.columns:
+            source += ["--columns", args.columns]
+    else:
+        source = ["--source", args.source, "--rate", f"{args.rate:g}"]
     procs = [
-        ("acquire", py + ["imubus_acquire", "--source", args.source, "--rate", f"{args.rate:g}"] + common),
-        ("calibrate", py + ["imubus_calibrate", "--profile", "acc_gyro"] + common),
+        ("acquire", py + ["imubus_acquire"] + source + common),
+        ("calibrate", py + ["imubus_calibrate", "--profile", args.profile] + common),
         ("fuse", py + ["imubus_fuse", "--algorithm", args.algorithm] + common),
     ]
     if args.viz != "none":
@@ -140,7 +160,11 @@ class Monitor:
             r, p = roll_pitch_from_up(truth["up"])
             text += f"   (truth roll {np.degrees(r):7.1f}°  pitch {np.degrees(p):7.1f}°)"
         rate = acq.get("rates_hz", {}).get("samples_published")
-        return text + (f"   raw {rate:.0f} Hz" if rate else "")
+        text += f"   raw {rate:.0f} Hz" if rate else ""
+        detail = acq.get("detail", {})
+        if detail.get("source") == "serial" and detail.get("state") != "connected":
+            text += f"   serial port {detail.get('state')} for {detail.get('outage_s', 0):.1f} s"
+        return text
 
     def close(self) -> None:
         for s in self._subs:
@@ -155,7 +179,7 @@ def _open_rendezvous(port: int) -> zenoh.Session:
         return zenoh.open(config)
     except zenoh.ZError as e:
         raise SystemExit(f"imubus up: cannot listen on tcp/127.0.0.1:{port} ({e}); "
-                         "is another imubus up or a zenohd running? Choose another --port.") from None
+                         "is another imubus up or a zenohd running? Choose another --zenoh-port.") from None
 
 
 def _stop(children: list[tuple[str, subprocess.Popen]]) -> dict[str, int]:
@@ -205,7 +229,7 @@ def _supervise(args, names: list[str], monitor: Monitor, stop: threading.Event, 
         if not announced and set(names) <= monitor.alive:
             announced = True
             print(f"imubus up: {', '.join(names)} running on device {args.device!r} "
-                  f"(zenoh rendezvous tcp/127.0.0.1:{args.port}) after {now - started:.1f} s", flush=True)
+                  f"(zenoh rendezvous tcp/127.0.0.1:{args.zenoh_port}) after {now - started:.1f} s", flush=True)
             if args.rrd:
                 print(f"imubus up: recording to {os.path.abspath(args.rrd)}", flush=True)
             print("imubus up: Ctrl-C stops everything", flush=True)
@@ -227,10 +251,13 @@ def run(args: argparse.Namespace) -> int:
     if args.viz == "save" and not args.rrd:
         print("imubus up: --viz save needs --rrd PATH", file=sys.stderr)
         return 2
+    if args.source == "serial" and not args.port:
+        print("imubus up: --source serial needs --port PORT (e.g. /dev/ttyUSB0)", file=sys.stderr)
+        return 2
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    rendezvous = _open_rendezvous(args.port)
+    rendezvous = _open_rendezvous(args.zenoh_port)
     monitor = Monitor(rendezvous, args.device, args.algorithm)
     procs = plan(args)
     children: list[tuple[str, subprocess.Popen]] = []

@@ -1,4 +1,8 @@
-"""The acquire service: a source's samples, paced on an absolute schedule, onto imu/<device>/raw."""
+"""The acquire service: a source's samples onto imu/<device>/raw.
+
+sim: the simulated board, paced on an absolute schedule. serial: a real device on a serial
+port, one batch per read, so batching follows the device's bursts.
+"""
 
 import argparse
 import math
@@ -11,11 +15,15 @@ from imubus_contract.messages import Kind
 from imubus_contract.service import Service, make_parser, setup_logging
 
 from .board import BoardParams
+from .formats import DECODER_NAMES
+from .formats.csv_counts import DEFAULT_COLUMNS
 from .pacing import Schedule
 from .record import record_csv
+from .serial_source import PortConfigError, SerialSource
 from .sim import DEFAULT_RATE_HZ, Simulator
 
-SOURCES = ("sim",)
+SOURCES = ("sim", "serial")
+_DETAIL_EVERY_S = 0.1  # the serial source's status detail is refreshed this often
 _WARN_EVERY_S = 5.0  # falling behind is logged at most this often
 _BOARD = BoardParams()
 
@@ -58,14 +66,32 @@ def build_parser() -> argparse.ArgumentParser:
                                "the simulator also publishes its ground truth on imu/<device>/truth.")
     p.add_argument("--source", choices=SOURCES, default="sim",
                    help="where samples come from; sim: a simulated Acc_Gyro board (LIS331AL + LPR550AL, "
-                        "10-bit ADC) moving through a scripted 60 s motion that repeats")
-    p.add_argument("--batch", type=_positive_int, default=1, metavar="N", help="samples per published message")
+                        "10-bit ADC) moving through a scripted 60 s motion that repeats; serial: a device on "
+                        "--port (no truth is published)")
+    p.add_argument("--batch", type=_positive_int, default=1, metavar="N",
+                   help="samples per published message (sim; the serial source publishes one message per read)")
     p.add_argument("--wait-subscriber", type=float, default=5.0, metavar="SECONDS",
                    help="hold the first sample until a subscriber to the raw key appears, at most this long")
     p.add_argument("--record-csv", metavar="FILE",
                    help="offline: write --duration seconds of samples to FILE as fast as possible, without "
                         "Zenoh; columns t,AdcRx,AdcRy,AdcRz,AdcGyroXZ,AdcGyroYZ,qw,qx,qy,qz (t in s from 0, "
                         "the truth quaternion w,x,y,z sensor to earth)")
+    ser = p.add_argument_group("serial source")
+    ser.add_argument("--port", metavar="PORT",
+                     help="serial device or pyserial URL, e.g. /dev/ttyUSB0, /dev/serial/by-id/..., "
+                          "socket://HOST:PORT, rfc2217://HOST:PORT; waited for if it is not there yet, and "
+                          "reopened after an unplug")
+    ser.add_argument("--baud", type=_positive_int, default=115200, help="baud rate")
+    ser.add_argument("--format", choices=DECODER_NAMES, default="auto",
+                     help="wire format: acc_gyro (AdcRx,AdcRy,AdcRz,AdcGyroXZ,AdcGyroYZ[,t_us] lines), csv "
+                          "(integer lines, see --columns), frame (binary, docs/serial-protocol.md), mavlink "
+                          "(RAW_IMU, SCALED_IMU, HIGHRES_IMU); auto: recognise it from the first bytes and "
+                          "report the choice and why in the status")
+    ser.add_argument("--columns", metavar="MAP",
+                     help=f"csv column map, a comma list of ax,ay,az,gx,gy,gz,t_us,seq,skip; ax..gz go to "
+                          f"counts slots 0..5; without it: {DEFAULT_COLUMNS}")
+    ser.add_argument("--nominal-rate", type=_positive_float, metavar="HZ",
+                     help="the device's sample rate, if known; without it the rate is estimated from the data")
     sim = p.add_argument_group("sim source")
     sim.add_argument("--rate", type=_positive_float, default=DEFAULT_RATE_HZ, metavar="HZ", help="sample rate")
     sim.add_argument("--seed", type=int, default=0, help="seed of the motion's variations and of the sensor noise")
@@ -136,10 +162,61 @@ def publish_sim(svc: Service, sim: Simulator, batch: int) -> None:
         truth_pub.undeclare()
 
 
+def publish_serial(svc: Service, source: SerialSource) -> None:
+    """Publish one RAW batch per read of the port until stopped or --duration has elapsed."""
+    options = dict(congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
+    raw_pub = svc.session.declare_publisher(keys.raw(svc.device), **options)
+    svc.detail = source.detail()
+    svc.ready()
+    # A device cannot be paused: open the port only once someone listens, so the first samples count.
+    _await_subscriber(svc, raw_pub, svc.args.wait_subscriber)
+    end = math.inf if svc.args.duration is None else time.monotonic() + svc.args.duration
+    reported = source.counters()
+    for name, value in reported.items():
+        svc.count(name, value)  # every counter shows from the first report, zeros too
+    next_detail = 0.0
+    try:
+        while not svc.stop_event.is_set():
+            now = time.monotonic()
+            if now >= end:
+                break
+            batch = source.read(svc.stop_event)
+            if batch is not None and len(batch):
+                raw_pub.put(codec.encode(Kind.RAW, batch))
+            for name, value in source.counters().items():
+                if value != reported.get(name, 0):
+                    svc.count(name, value - reported.get(name, 0))
+                    reported[name] = value
+            if now >= next_detail:
+                next_detail = now + _DETAIL_EVERY_S
+                svc.detail = source.detail()
+    finally:
+        svc.detail = source.detail()
+        source.close()
+        raw_pub.undeclare()
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run imubus-acquire; return the exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.source == "serial":
+        if args.port is None:
+            parser.error("--source serial needs --port PORT")
+        if args.record_csv is not None:
+            parser.error("--record-csv records the simulator; it does not go with --source serial")
+        try:
+            source = SerialSource.open(args.port, args.baud, args.format, args.columns, args.nominal_rate,
+                                       setup_logging("acquire", args.log_level))
+        except ValueError as e:
+            parser.error(str(e))
+        try:
+            with Service("acquire", args) as svc:
+                publish_serial(svc, source)
+        except (zenoh.ZError, PortConfigError) as e:
+            setup_logging("acquire", args.log_level).error("%s", e)
+            return 1
+        return 0
     if args.record_csv is not None:
         if args.duration is None:
             parser.error("--record-csv needs --duration SECONDS (of simulated time)")
