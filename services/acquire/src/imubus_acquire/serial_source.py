@@ -229,6 +229,8 @@ class RawAssembler:
     def counters(self) -> dict[str, int]:
         """Every drop and error reason so far, prefixed by where it was found."""
         out = {f"decode_{k}": v for k, v in self.decoder.errors.items()}
+        # Messages of other kinds on a MAVLink link are expected, not errors, but still counted.
+        out.update({f"ignored_{k}": v for k, v in getattr(self.decoder, "ignored", {}).items()})
         if self.timeline is not None:
             out.update({f"timeline_{k}": v for k, v in self.timeline.errors.items()})
         out.update({f"assemble_{k}": v for k, v in self.errors.items()})
