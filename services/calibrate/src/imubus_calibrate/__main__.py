@@ -13,7 +13,8 @@ from .zero_rate import Stillness
 DESCRIPTION = (
     "Convert raw ADC counts into SI units (m/s², rad/s) with a board profile (the seed's formulas 2 and 3). "
     "Live: subscribes imu/<device>/raw and publishes imu/<device>/calibrated, first measuring the gyro zero "
-    "rate while the device is held still. Offline: with --input, converts a CSV file and opens no Zenoh session.")
+    "rate while the device is held still. Offline: with --input, converts a CSV file and opens no Zenoh session. "
+    "Guided calibrations: `imubus-calibrate accel-6pos --help` and `imubus-calibrate axis-map --help`.")
 
 
 def _positive(value: str) -> float:
@@ -57,8 +58,16 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+WIZARDS = ("accel-6pos", "axis-map")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run imubus-calibrate; returns the exit code (0 on a clean stop, 2 on bad input)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] in WIZARDS:
+        from .wizard import main as wizard
+
+        return wizard(argv)
     parser = build_parser()
     args = parser.parse_args(argv)
     profile = profiles[args.profile]
