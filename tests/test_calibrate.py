@@ -5,14 +5,15 @@ import math
 import numpy as np
 import pytest
 
-from imubus_calibrate import convert, profiles
+from imubus_calibrate import convert
 from imubus_calibrate.__main__ import main
-from imubus_calibrate.profiles import ACC_GYRO, BoardProfile, calibration_id
+from imubus_calibrate.convert import Conversion
+from imubus_calibrate.profiles import load_profile
 from imubus_calibrate.zero_rate import Stillness, ZeroRateMeter, assess, window_end
 from imubus_contract import messages
 from imubus_contract.csvio import read_columns
 
-P = ACC_GYRO
+P = load_profile("acc_gyro")
 COUNTS_PER_V = 1023 / 3.3
 
 
@@ -85,9 +86,8 @@ def test_rotation_about_each_axis_lands_on_the_right_body_axis():
     gyro = convert.calibrate_batch(raw_batch(counts), prof)["gyro"]
     rate = math.radians(31 * 3.3 / 1023 / 0.002)
     np.testing.assert_allclose(gyro, [[0, -rate, 0], [rate, 0, 0]], atol=1e-12)
-    # Inverting a channel flips its sign; the slots can be rewired through a profile dict.
-    d = prof.to_dict() | {"invert": [-1, 1], "gyro_slots": [4, 3]}
-    gyro2 = convert.calibrate_batch(raw_batch(counts), BoardProfile.from_dict(d))["gyro"]
+    # Inverting a channel flips its sign; the slots can be rewired by an axis map.
+    gyro2 = convert.calibrate_batch(raw_batch(counts), prof.with_axis_map([4, 3], [-1, 1]))["gyro"]
     np.testing.assert_allclose(gyro2, [[rate, 0, 0], [0, rate, 0]], atol=1e-12)
 
 
@@ -99,12 +99,14 @@ def test_flags_saturation_and_gyro_z_absent():
         [512, 512, 700, 1023, 380, 0],  # gyro at the high stop
         [512, 512, 700, 380, 0, 0],  # gyro at the low stop
         [512, 2000, 700, 380, -5, 0],  # beyond the range on both
-        [1, 512, 1022, 1, 1022, 0],  # one count inside the stops: not saturated
+        [1, 512, 1022, 1, 1022, 0],  # one count inside the stops, but beyond ±2 g and ±500 deg/s
+        [808, 512, 512, 691, 512, 0],  # 1.999 g and 499.5 deg/s: within range
+        [809, 512, 512, 692, 512, 0],  # 2.006 g and 502.7 deg/s: over range
     ])
     flags = convert.calibrate_batch(raw_batch(counts), P)["flags"]
     acc, gyro = messages.ACC_SATURATED, messages.GYRO_SATURATED
     assert np.all(flags & messages.GYRO_Z_ABSENT)
-    assert [int(f & (acc | gyro)) for f in flags] == [0, acc, acc, gyro, gyro, acc | gyro, 0]
+    assert [int(f & (acc | gyro)) for f in flags] == [0, acc, acc, gyro, gyro, acc | gyro, acc | gyro, 0, acc | gyro]
     np.testing.assert_array_equal(convert.calibrate_batch(raw_batch(counts), P)["gyro"][:, 2], 0.0)
 
 
@@ -116,26 +118,17 @@ def test_empty_batch_and_finite_guard():
     assert convert.finite_rows(cal).tolist() == [True, False, True]
 
 
-# -- profiles ---------------------------------------------------------------------------------------
-def test_profile_registry_dict_round_trip_and_validation():
-    assert profiles.profiles["acc_gyro"] is ACC_GYRO
-    assert ACC_GYRO.full_scale == 1023 and ACC_GYRO.channels[:5] == (
-        "AdcRx", "AdcRy", "AdcRz", "AdcGyroXZ", "AdcGyroYZ")
-    assert BoardProfile.from_dict(ACC_GYRO.to_dict()) == ACC_GYRO
-    with pytest.raises(ValueError, match="unknown profile key"):
-        BoardProfile.from_dict(ACC_GYRO.to_dict() | {"bogus": 1})
-    for bad, match in [({"gyro_sensitivity": [0.002, 0]}, "nonzero"), ({"adc_bits": 0}, "adc_bits"),
-                       ({"acc_slots": [0, 1, 3]}, "distinct"), ({"invert": [2, 1]}, "invert"),
-                       ({"acc_zero_v": [1.65, 1.65]}, "expected 3"), ({"vref": float("nan")}, "finite")]:
-        with pytest.raises(ValueError, match=match):
-            BoardProfile.from_dict(ACC_GYRO.to_dict() | bad)
-
-
-def test_calibration_id_is_nonzero_and_follows_the_values():
-    a = calibration_id(ACC_GYRO.with_gyro_zero((1.245, 1.23)))
-    assert a != 0 and a < 2**32
-    assert a == calibration_id(ACC_GYRO.with_gyro_zero((1.245, 1.23)))
-    assert a != calibration_id(ACC_GYRO.with_gyro_zero((1.2451, 1.23)))
+# -- the Conversion object -------------------------------------------------------------------------
+def test_conversion_matches_the_seed_formulas_and_reports_raw_units():
+    conv = Conversion(P)
+    counts = np.array([[586, 630, 561, 571, 323, 0]])
+    np.testing.assert_allclose(conv.gyro_raw(counts)[0], [571 * 3.3 / 1023, 323 * 3.3 / 1023], rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(conv.gyro_dps_per_slot(counts), convert.gyro_dps(counts, P))
+    rate_axz, rate_ayz = conv.gyro_dps_per_slot(counts)[0]
+    np.testing.assert_allclose(conv.body_rates(counts)[0], [math.radians(rate_ayz), -math.radians(rate_axz), 0])
+    assert conv.calibration_id == 0 and P.raw_gyro_unit == "V" and P.counts_per_raw_unit == 1023 / 3.3
+    cal = conv.calibrate_batch(raw_batch(counts), bias_rad_s=[0.01, -0.02, 0.5])
+    np.testing.assert_allclose(cal["gyro"][0], conv.body_rates(counts)[0] - [0.01, -0.02, 0.0], atol=1e-15)
 
 
 # -- zero rate --------------------------------------------------------------------------------------
