@@ -1,14 +1,23 @@
 """Shared test helpers: free ports, a Zenoh rendezvous on loopback, waiting on conditions."""
 
+import atexit
 import json
+import os
+import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 import pytest
 import zenoh
+
+# Calibrate services started by tests save their calibrations here, not in the working tree.
+if "IMUBUS_CALIBRATION_DIR" not in os.environ:
+    os.environ["IMUBUS_CALIBRATION_DIR"] = tempfile.mkdtemp(prefix="imubus-test-calibrations-")
+    atexit.register(shutil.rmtree, os.environ["IMUBUS_CALIBRATION_DIR"], ignore_errors=True)
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"

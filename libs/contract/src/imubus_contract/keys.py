@@ -45,6 +45,16 @@ def alive(device: str, service: str) -> str:
     return f"{ROOT}/{check_name(device, 'device')}/alive/{check_name(service, 'service')}"
 
 
+def calibration(device: str) -> str:
+    """Queryable: the calibration in force (JSON reply)."""
+    return f"{ROOT}/{check_name(device, 'device')}/calibration"
+
+
+def calibration_zero_rate(device: str) -> str:
+    """Queryable: start a new gyro zero-rate measurement (JSON reply)."""
+    return f"{calibration(device)}/zero_rate"
+
+
 def parse(key: str) -> tuple[str, str, str | None]:
     """Split 'imu/<device>/<kind>[/<name>]' into (device, kind, name); ValueError if not ours."""
     parts = str(key).split("/")

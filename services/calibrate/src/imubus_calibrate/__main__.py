@@ -2,19 +2,26 @@
 
 import argparse
 import sys
+from pathlib import Path
 
 from imubus_contract.csvio import CsvError
 from imubus_contract.service import make_parser
 
 from . import offline, service
-from .profiles import profiles
+from .bias import BiasParams
+from .calibration import Calibration, default_dir
+from .convert import Conversion
+from .profiles import add_profile_arguments, profile_from_args
 from .zero_rate import Stillness
 
 DESCRIPTION = (
-    "Convert raw ADC counts into SI units (m/s², rad/s) with a board profile (the seed's formulas 2 and 3). "
-    "Live: subscribes imu/<device>/raw and publishes imu/<device>/calibrated, first measuring the gyro zero "
-    "rate while the device is held still. Offline: with --input, converts a CSV file and opens no Zenoh session. "
-    "Guided calibrations: `imubus-calibrate accel-6pos --help` and `imubus-calibrate axis-map --help`.")
+    "Convert raw ADC counts into SI units (m/s², rad/s) with a board profile (the seed's formulas 2 and 3 for "
+    "analog boards) and an optional calibration file. Live: subscribes imu/<device>/raw and publishes "
+    "imu/<device>/calibrated, first measuring the gyro zero rate while the device is held still, then tracking "
+    "the gyro bias whenever it rests; answers queries on imu/<device>/calibration (the calibration in force, "
+    "JSON) and imu/<device>/calibration/zero_rate (start a new zero-rate measurement). Offline: with --input, "
+    "converts a CSV file and opens no Zenoh session. Guided calibrations: `imubus-calibrate accel-6pos --help` "
+    "and `imubus-calibrate axis-map --help`.")
 
 
 def _positive(value: str) -> float:
@@ -30,9 +37,17 @@ def _positive(value: str) -> float:
 def build_parser() -> argparse.ArgumentParser:
     """The command's argument parser: the common service options plus calibrate's own."""
     p = make_parser("calibrate", DESCRIPTION)
-    p.add_argument("--profile", default="acc_gyro", choices=sorted(profiles),
-                   help="board profile: ADC, sensitivities, zero levels and channel mapping")
-    z = p.add_argument_group("gyro zero rate", "start-up measurement of VzeroRate while the device is still")
+    add_profile_arguments(p)
+    p.add_argument("--calibration", metavar="FILE",
+                   help="calibration file to apply (see docs/calibration.md): its accelerometer correction, "
+                        "axis map and gyro zero; the gyro zero serves until the start-up zero-rate "
+                        "measurement succeeds; without it, the profile's datasheet values alone")
+    p.add_argument("--save-dir", metavar="DIR", type=Path, default=default_dir(),
+                   help="where each new zero-rate measurement is saved as a calibration file "
+                        "<device>-<id>.toml, merged with --calibration (env IMUBUS_CALIBRATION_DIR, "
+                        "else ./calibrations)")
+    z = p.add_argument_group("gyro zero rate", "measurement of VzeroRate while the device is still, at start "
+                             "and whenever imu/<device>/calibration/zero_rate is queried")
     z.add_argument("--zero-rate-window", type=_positive, default=Stillness.window_s, metavar="S",
                    help="length of one still window to average, seconds of sensor time")
     z.add_argument("--zero-rate-timeout", type=_positive, default=Stillness.timeout_s, metavar="S",
@@ -43,8 +58,15 @@ def build_parser() -> argparse.ArgumentParser:
     z.add_argument("--still-acc-tol", type=_positive, default=Stillness.acc_tol_g, metavar="G",
                    help="still if every |acc| is within 1 g ± this, g")
     z.add_argument("--skip-zero-rate", action="store_true",
-                   help="do not measure; use the profile's datasheet VzeroRate (samples flagged "
-                        "zero_rate_uncalibrated, calibration_id 0)")
+                   help="do not measure at start; use the gyro zero of --calibration, else the profile's "
+                        "datasheet VzeroRate (samples flagged zero_rate_uncalibrated, calibration_id 0)")
+    b = p.add_argument_group("gyro bias", "online tracking of the gyro bias while the device rests")
+    b.add_argument("--bias-tracking", choices=("on", "off"), default="on",
+                   help=f"follow the gyro bias whenever every gyro axis stays below "
+                        f"{BiasParams.threshold_dps:g} deg/s for {BiasParams.rest_s:g} s with the accelerometer "
+                        f"steady (direction within {BiasParams.max_tilt_deg:g} deg, |acc| within "
+                        f"{BiasParams.acc_tol_g:g} g of 1 g), with a {BiasParams.cutoff_hz:g} Hz corner; "
+                        f"|bias| is limited to {BiasParams.max_bias_dps:g} deg/s; the published gyro has it removed")
     o = p.add_argument_group("offline", "convert a file instead of serving the bus (no Zenoh session)")
     o.add_argument("--input", metavar="RAW.csv",
                    help="CSV of raw counts: columns t (s) and the profile's channels, for acc_gyro "
@@ -70,13 +92,20 @@ def main(argv: list[str] | None = None) -> int:
         return wizard(argv)
     parser = build_parser()
     args = parser.parse_args(argv)
-    profile = profiles[args.profile]
+    try:
+        profile = profile_from_args(args)
+        calibration = Calibration.load(args.calibration) if args.calibration else None
+        Conversion(profile, calibration)  # refuses a calibration made for another board
+    except ValueError as e:
+        print(f"imubus-calibrate: error: {e}", file=sys.stderr)
+        return 2
     if args.input is None:
         if args.output is not None or args.measure_zero_rate is not None:
             parser.error("--output and --measure-zero-rate need --input")
         still = Stillness(window_s=args.zero_rate_window, timeout_s=args.zero_rate_timeout,
                           gyro_std_dps=args.still_gyro_std, acc_tol_g=args.still_acc_tol)
-        return service.run(args, profile, still)
+        bias = BiasParams() if args.bias_tracking == "on" else None
+        return service.run(args, profile, still, calibration, save_dir=args.save_dir, bias=bias)
     if args.output is None:
         parser.error("--input needs --output")
     still = None
@@ -84,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
         still = Stillness(window_s=args.measure_zero_rate, timeout_s=float("inf"),
                           gyro_std_dps=args.still_gyro_std, acc_tol_g=args.still_acc_tol)
     try:
-        summary = offline.calibrate_file(args.input, args.output, profile, still)
+        summary = offline.calibrate_file(args.input, args.output, profile, still, calibration)
     except (CsvError, offline.OfflineError) as e:
         print(f"imubus-calibrate: error: {e}", file=sys.stderr)
         return 2

@@ -1,13 +1,13 @@
-"""Start-up gyro zero-rate (VzeroRate) measurement: wait for a still window, then average it."""
+"""Gyro zero-rate (VzeroRate) measurement: wait for a still window, then average each gyro channel."""
 
 from dataclasses import dataclass
 
 import numpy as np
 
-from .convert import acc_g, gyro_volts
-from .profiles import BoardProfile
+from .convert import Conversion
+from .profiles import Profile
 
-CHANNELS = ("XZ", "YZ")
+CHANNELS = ("XZ", "YZ")  # the seed's 2-axis gyro channels
 _EPS = 1e-9  # relative slack so that a window of exactly window_s counts as full
 
 
@@ -36,10 +36,15 @@ class WindowStats:
     n: int  # samples
     t_start_s: float  # sensor time of the first sample, s
     t_end_s: float  # sensor time of the last sample, s
-    zero_v: tuple[float, float]  # mean voltage of the XZ and YZ gyro channels, V
-    gyro_std_dps: tuple[float, float]  # std of the XZ and YZ gyro channels, deg/s
+    zero: tuple[float, ...]  # mean raw reading of each gyro channel (V analog, counts digital)
+    gyro_std_dps: tuple[float, ...]  # std of each gyro channel, deg/s
     acc_norm_min_g: float  # smallest |acc|, g
     acc_norm_max_g: float  # largest |acc|, g
+
+    @property
+    def zero_v(self) -> tuple[float, ...]:
+        """The mean raw readings (an older name of zero)."""
+        return self.zero
 
     @property
     def duration_s(self) -> float:
@@ -61,6 +66,16 @@ class Verdict:
         return "; ".join(self.reasons)
 
 
+def channel_labels(profile: Profile) -> tuple[str, ...]:
+    """What each gyro channel measures: XZ, YZ (the seed's 2-axis gyro) or its signed body axis."""
+    return CHANNELS if profile.gyro_kind == "seed_2axis" else tuple(profile.gyro_axes)
+
+
+def as_conversion(source: Profile | Conversion) -> Conversion:
+    """The conversion to measure with: a profile alone, or a profile with a calibration."""
+    return source if isinstance(source, Conversion) else Conversion(source)
+
+
 def window_end(t_s: np.ndarray, window_s: float) -> int | None:
     """Index of the last sample of the first full window starting at t_s[0], or None if none yet.
 
@@ -74,18 +89,19 @@ def window_end(t_s: np.ndarray, window_s: float) -> int | None:
     return int(np.argmax(full)) + 1 if full.any() else None
 
 
-def assess(t_s: np.ndarray, counts: np.ndarray, profile: BoardProfile, still: Stillness) -> Verdict:
+def assess(t_s: np.ndarray, counts: np.ndarray, source: Profile | Conversion, still: Stillness) -> Verdict:
     """Apply the stillness tests to one window of raw counts (n, 6) at sensor times t_s (n,)."""
-    gyro_v = gyro_volts(counts, profile)
-    std_dps = gyro_v.std(axis=0) / np.abs(np.array(profile.gyro_sensitivity))
-    norms = np.linalg.norm(acc_g(counts, profile), axis=1)
+    conversion = as_conversion(source)
+    gyro_raw = conversion.gyro_raw(counts)
+    std_dps = gyro_raw.std(axis=0) / np.abs(np.array(conversion.profile.gyro_per_dps))
+    norms = np.linalg.norm(conversion.acc_g(counts), axis=1)
     stats = WindowStats(
         n=len(t_s), t_start_s=float(t_s[0]), t_end_s=float(t_s[-1]),
-        zero_v=tuple(float(v) for v in gyro_v.mean(axis=0)),
+        zero=tuple(float(v) for v in gyro_raw.mean(axis=0)),
         gyro_std_dps=tuple(float(s) for s in std_dps),
         acc_norm_min_g=float(norms.min()), acc_norm_max_g=float(norms.max()))
     reasons = [f"gyro {ch} std {s:.3g} deg/s > {still.gyro_std_dps:g}"
-               for ch, s in zip(CHANNELS, std_dps) if not s < still.gyro_std_dps]
+               for ch, s in zip(channel_labels(conversion.profile), std_dps) if not s < still.gyro_std_dps]
     worst = max((stats.acc_norm_min_g, stats.acc_norm_max_g), key=lambda g: abs(g - 1))
     if not abs(worst - 1) <= still.acc_tol_g:
         reasons.append(f"|acc| {worst:.3f} g outside 1 ± {still.acc_tol_g:g} g")
@@ -93,15 +109,15 @@ def assess(t_s: np.ndarray, counts: np.ndarray, profile: BoardProfile, still: St
 
 
 class ZeroRateMeter:
-    """Feed raw counts with sensor time; measures VzeroRate from the first still window.
+    """Feed raw counts with sensor time; measures each gyro channel's zero level from the first still window.
 
     state is 'measuring' until a window passes the stillness tests ('calibrated', result holds
     that window's verdict) or timeout_s of sensor time pass without one ('timed_out').
     Windows do not overlap: a moving window is discarded and the next one tried.
     """
 
-    def __init__(self, profile: BoardProfile, still: Stillness = Stillness()):
-        self.profile = profile
+    def __init__(self, source: Profile | Conversion, still: Stillness = Stillness()):
+        self.conversion = as_conversion(source)
         self.still = still
         self.state = "measuring"
         self.result: Verdict | None = None
@@ -112,9 +128,14 @@ class ZeroRateMeter:
         self._elapsed_s = 0.0  # sensor time seen so far, counting only forward steps
 
     @property
-    def zero_v(self) -> tuple[float, float] | None:
-        """Measured VzeroRate (V) of the XZ and YZ channels, once calibrated."""
-        return self.result.stats.zero_v if self.result else None
+    def zero(self) -> tuple[float, ...] | None:
+        """Measured zero level of each gyro channel (profile.gyro_slots order, raw units), once calibrated."""
+        return self.result.stats.zero if self.result else None
+
+    @property
+    def zero_v(self) -> tuple[float, ...] | None:
+        """The measured zero levels (an older name of zero)."""
+        return self.zero
 
     @property
     def elapsed_s(self) -> float:
@@ -145,7 +166,7 @@ class ZeroRateMeter:
         deadline_t = t[-1] - (self._elapsed_s - self.still.timeout_s)  # sensor time of the timeout
         verdicts = []
         while (j := window_end(t, self.still.window_s)) is not None and t[j] <= deadline_t + 1e-9:
-            verdict = assess(t[:j + 1], c[:j + 1], self.profile, self.still)
+            verdict = assess(t[:j + 1], c[:j + 1], self.conversion, self.still)
             verdicts.append(verdict)
             self.last = verdict
             t, c = t[j + 1:], c[j + 1:]
