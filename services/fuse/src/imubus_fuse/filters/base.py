@@ -17,6 +17,7 @@ REASONS = ("gyro_nonfinite", "acc_nonfinite", "acc_zero", "acc_absurd", "gyro_ab
            "time_not_increasing", "time_jump", "numeric")
 
 UP = (0.0, 0.0, 1.0)  # the output before the first usable accelerometer sample
+NO_RATE = (0.0, 0.0, 0.0)  # rad/s; stands in for an untrusted gyro where a rate must be given
 
 
 class ParamError(ValueError):
@@ -117,7 +118,8 @@ class Filter:
 
     Subclasses set `name` and `Params`, keep their state in reset(), and implement
     _initialise(gyro, acc) (set the attitude from one accelerometer reading) and
-    _step(gyro, acc, dt) -> flags (acc is None when the accelerometer is not trusted).
+    _step(gyro, acc, dt) -> flags (acc is None when the accelerometer is not trusted); those
+    whose state depends on the gyro beyond propagation override _step_without_gyro too.
     The base class guards the inputs, so _step only ever sees finite, plausible values.
     """
 
@@ -156,19 +158,25 @@ class Filter:
         return None
 
     # -- the step -----------------------------------------------------------------------------------
-    def update(self, gyro, acc, dt: float, acc_trusted: bool = True) -> int:
+    def update(self, gyro, acc, dt: float, acc_trusted: bool = True, gyro_trusted: bool = True) -> int:
         """Fuse one sample (gyro rad/s, acc m/s², dt s since the last accepted sample); return its flags.
 
         acc_trusted=False (e.g. a saturated accelerometer) propagates with the gyro only.
+        gyro_trusted=False (e.g. a saturated gyro) propagates nothing: the gyro does not move the
+        state, the accelerometer alone corrects it with the filter's usual weighting (GYRO_SKIPPED).
+        An untrusted reading is not used, so it is not checked either.
         dt is not used by the sample that initialises the filter.
         """
-        reason = self._check(gyro, acc if acc_trusted else None, dt)
+        reason = self._check(gyro if gyro_trusted else None, acc if acc_trusted else None, dt)
         flags = HAS_BIAS if self.bias is not None else 0
         if reason is not None:
             self.rejected[reason] += 1
             return flags | INPUT_REJECTED
         if not acc_trusted:
             flags |= ACC_IGNORED
+        if not gyro_trusted:
+            flags |= GYRO_SKIPPED
+            gyro = NO_RATE
         if self.initialised and (dt > self.params.max_dt or dt < -self.params.max_dt):
             # A clock jump (either way): integrating the gyro over it is meaningless, start again.
             self.rejected["time_jump"] += 1
@@ -180,7 +188,10 @@ class Filter:
                 self.initialised = True
             return flags | GYRO_SKIPPED
         before = self.up
-        flags |= self._step(gyro, acc if acc_trusted else None, dt)
+        if gyro_trusted:
+            flags |= self._step(gyro, acc if acc_trusted else None, dt)
+        else:
+            flags |= self._step_without_gyro(acc if acc_trusted else None, dt)
         if not _is_unit(self.up):
             # Never publish a broken state: restart from the last good one, as if the accelerometer read it.
             self.rejected["numeric"] += 1
@@ -193,12 +204,13 @@ class Filter:
         return flags
 
     def _check(self, gyro, acc, dt) -> str | None:
-        """The reason to reject this sample, or None; acc is None when it is not going to be used."""
-        gx, gy, gz = float(gyro[0]), float(gyro[1]), float(gyro[2])
-        if not (math.isfinite(gx) and math.isfinite(gy) and math.isfinite(gz)):
-            return "gyro_nonfinite"
-        if math.hypot(gx, gy, gz) > MAX_GYRO:
-            return "gyro_absurd"
+        """The reason to reject this sample, or None; gyro or acc is None when it is not going to be used."""
+        if gyro is not None:
+            gx, gy, gz = float(gyro[0]), float(gyro[1]), float(gyro[2])
+            if not (math.isfinite(gx) and math.isfinite(gy) and math.isfinite(gz)):
+                return "gyro_nonfinite"
+            if math.hypot(gx, gy, gz) > MAX_GYRO:
+                return "gyro_absurd"
         if acc is not None:
             ax, ay, az = float(acc[0]), float(acc[1]), float(acc[2])
             if not (math.isfinite(ax) and math.isfinite(ay) and math.isfinite(az)):
@@ -217,6 +229,16 @@ class Filter:
 
     def _step(self, gyro, acc, dt: float) -> int:
         raise NotImplementedError
+
+    def _step_without_gyro(self, acc, dt: float) -> int:
+        """A step the gyro does not move: the accelerometer alone corrects (acc None: nothing changes).
+
+        By default _step with the rate that propagates nothing: the filter's own bias estimate,
+        which it subtracts, or zero. Filters that keep other gyro-driven state override this.
+        """
+        if acc is None:
+            return 0
+        return self._step(self.bias or NO_RATE, acc, dt)
 
 
 def _is_unit(v) -> bool:

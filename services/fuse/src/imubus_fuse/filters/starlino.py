@@ -64,10 +64,22 @@ class Starlino(Filter):
             rz_gyro = sign * math.sqrt(max(0.0, 1 - rx_gyro ** 2 - ry_gyro ** 2))
             r_gyro = (rx_gyro, ry_gyro, rz_gyro)
 
+        self._fuse(r_gyro, acc)
+        return flags
+
+    def _step_without_gyro(self, acc, dt: float) -> int:
+        # An untrusted gyro: Rgyro = Rest(n-1), as the seed does when the gyro cannot be used;
+        # the rate memory keeps the last trusted rate.
+        self._fuse(self._rest, acc)
+        return 0
+
+    def _fuse(self, r_gyro, acc) -> None:
+        """Rest(n) from Rgyro and Racc (None: not trusted) with the seed's weighted mean."""
+        p = self.params
         if acc is None:
             # No accelerometer this step: the gyro alone, the limit of an infinite weight.
             self._rest = normalize(r_gyro)
-            return flags
+            return
         rx_acc, ry_acc, rz_acc = normalize(acc)  # the seed insists: Racc normalised
         w = p.w_gyro
         est = ((rx_acc + w * r_gyro[0]) / (1 + w),
@@ -76,4 +88,3 @@ class Starlino(Filter):
         if math.hypot(*est) == 0.0:
             est = r_gyro  # Racc exactly opposite w·Rgyro (w = 1): the mean has no direction
         self._rest = normalize(est)
-        return flags
