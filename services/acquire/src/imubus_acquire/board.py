@@ -3,7 +3,9 @@
 The inverse of the seed's formulas 2 and 3: physical readings in, ADC counts out, with noise,
 sensor full-scale clipping, quantisation and the ADC's end stops. The gyro's true zero-rate
 voltages differ from the datasheet's 1.23 V, as on a real board, so a calibration that trusts
-the datasheet is visibly off.
+the datasheet is visibly off. Optional errors for calibration tests: an accelerometer that reads
+scale·(M·true) + offset (M a small misalignment), a gyro zero that drifts linearly with time, and
+gyro channels wired to swapped ADC inputs or with an inverted sign.
 """
 
 from dataclasses import dataclass
@@ -30,11 +32,28 @@ class BoardParams:
     gyro_range_dps: float = 500.0  # LPR550AL full scale
     acc_noise_g: float = 0.005  # rms, per axis
     gyro_noise_dps: float = 0.2  # rms, per channel
+    # The accelerometer reads diag(acc_scale)·acc_matrix·true + acc_offset_g (all in g, before noise).
+    acc_offset_g: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    acc_scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    acc_matrix: tuple[tuple[float, float, float], ...] = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+    gyro_drift_dps_per_min: float = 0.0  # both channels' zero rate moves by this much per minute of sensor time
+    gyro_swap: bool = False  # the XZ channel on ADC input 4 and the YZ channel on input 3
+    gyro_channel_invert: tuple[int, int] = (1, 1)  # extra sign of the XZ and YZ channels (a mounting flip)
 
     @property
     def adc_max(self) -> int:
         """Largest ADC count (2^bits - 1)."""
         return 2**self.adc_bits - 1
+
+
+def misalignment_matrix(angle_deg: float, seed: int = 0) -> tuple[tuple[float, float, float], ...]:
+    """A rotation by angle_deg about a seeded random axis, as the rows of a 3×3 matrix."""
+    axis = np.random.default_rng(seed).standard_normal(3)
+    axis /= np.linalg.norm(axis)
+    a = np.radians(angle_deg)
+    k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    m = np.eye(3) + np.sin(a) * k + (1 - np.cos(a)) * k @ k  # Rodrigues
+    return tuple(tuple(float(v) for v in row) for row in m)
 
 
 def rotate_to_sensor(q: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -69,11 +88,20 @@ class Board:
         self.params = params
         self.rng = rng
 
-    def counts(self, acc_g: np.ndarray, rates_dps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """ADC counts (n, 6) int32 in RAW channel order, and per-sample flags (n,) uint32."""
+    def counts(self, acc_g: np.ndarray, rates_dps: np.ndarray,
+               t_s: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """ADC counts (n, 6) int32 in RAW channel order, and per-sample flags (n,) uint32.
+
+        acc_g: true specific force, g; rates_dps: true (RateAxz, RateAyz), deg/s; t_s: sensor time,
+        s, which the gyro zero drift needs (None: no drift).
+        """
         p = self.params
         acc_g = np.asarray(acc_g, dtype=float).reshape(-1, 3)
         rates_dps = np.asarray(rates_dps, dtype=float).reshape(-1, 2)
+        acc_g = acc_g @ (np.asarray(p.acc_matrix, dtype=float).T * p.acc_scale) + p.acc_offset_g
+        rates_dps = rates_dps * p.gyro_channel_invert
+        if t_s is not None and p.gyro_drift_dps_per_min:
+            rates_dps = rates_dps + (np.asarray(t_s, dtype=float).reshape(-1, 1) / 60.0) * p.gyro_drift_dps_per_min
         if self.rng is not None:
             # One (n, 5) draw per call: the noise sequence is the same however samples are batched.
             noise = self.rng.standard_normal((len(acc_g), 5))
@@ -82,6 +110,8 @@ class Board:
         acc_v = np.clip(acc_g, -p.acc_range_g, p.acc_range_g) * p.acc_sensitivity_v_per_g + p.acc_zero_g_v
         gyro_v = (np.clip(rates_dps, -p.gyro_range_dps, p.gyro_range_dps) * p.gyro_invert
                   * p.gyro_sensitivity_v_per_dps + np.asarray(p.gyro_zero_rate_v))
+        if p.gyro_swap:
+            gyro_v = gyro_v[:, ::-1]
         volts = np.concatenate([acc_v, gyro_v], axis=1)
         adc = np.clip(np.rint(volts * p.adc_max / p.vref_v), 0, p.adc_max).astype(np.int32)
         counts = np.zeros((len(adc), 6), dtype=np.int32)

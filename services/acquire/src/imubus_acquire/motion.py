@@ -36,6 +36,28 @@ amplitudes by up to ±20 %, frequencies by up to ±10 %):
     59 – 60 s  rest, level (runs into the next period's starting rest)
 
 Peak rates of the slow rotations are 75 deg/s (at most 81 with a seed).
+
+Two more scripts drive the guided calibrations; they are exact (a seed changes nothing), with no
+shaking:
+
+six-faces, period 50 s: each face down in turn, held 5 s, with 2.5 s transitions; a 180° turn
+between opposite faces passes through level without stopping:
+
+     0 –  5 s  +Z up (face Z- down), level        27.5 – 30 s  roll +180° → 0
+     5 – 7.5   roll 0 → -90°                      30 – 32.5    pitch 0 → -90°
+   7.5 – 12.5  -Y up                            32.5 – 37.5    +X up
+  12.5 – 15    roll -90° → +90°                 37.5 – 40      pitch -90° → +90°
+    15 – 20    +Y up                              40 – 45      -X up
+    20 – 22.5  roll +90° → +180°                  45 – 47.5    pitch +90° → 0
+  22.5 – 27.5  -Z up                            47.5 – 50      rest, level (into the next period)
+
+axis-map, period 25 s: the seed's axis-mapping moves, each swing ±40° (peak rate 100 deg/s):
+
+     0 –  4 s  rest, level
+     4 – 10.5  pitch (about Y) 0 → +40° → -40° → +40° → -40° → 0
+  10.5 – 14.5  rest, level
+  14.5 – 21    roll (about X), the same swings
+    21 – 25    rest, level
 """
 
 from dataclasses import dataclass
@@ -44,6 +66,7 @@ import numpy as np
 
 G0 = 9.80665  # standard gravity, m/s²
 PERIOD_S = 60.0
+SCRIPTS = ("default", "six-faces", "axis-map")
 
 # (time s, angle deg) keyframes; the first and last values agree so the script repeats smoothly.
 _ROLL = [(0, 0), (4, 0), (7, 120), (9, 120), (15, -120), (17, -120), (20, 0), (53, 0), (55, 30), (57, 0),
@@ -54,6 +77,19 @@ _TILT = [(0, 0), (40, 0), (43, 100), (44, 100), (47, 0), (60, 0)]
 _DIAGONAL = np.array([1.0, 1.0, 0.0]) / np.sqrt(2)
 # (start s, end s, frequency Hz, peak acceleration m/s² in the earth frame)
 _SHAKES = [(48, 52, 2.0, (8.0, 5.0, 0.0)), (53, 57, 1.5, (0.0, 0.0, 5.0))]
+
+_SIX_FACES_ROLL = [(0, 0), (5, 0), (7.5, -90), (12.5, -90), (15, 90), (20, 90), (22.5, 180), (27.5, 180),
+                   (30, 0), (50, 0)]
+_SIX_FACES_PITCH = [(0, 0), (30, 0), (32.5, -90), (37.5, -90), (40, 90), (45, 90), (47.5, 0), (50, 0)]
+_SWINGS = [(0, 0), (1, 40), (2.5, -40), (4, 40), (5.5, -40), (6.5, 0)]  # (s from the start, deg)
+_AXIS_MAP_PITCH = [(0, 0)] + [(4 + t, a) for t, a in _SWINGS] + [(25, 0)]
+_AXIS_MAP_ROLL = [(0, 0)] + [(14.5 + t, a) for t, a in _SWINGS] + [(25, 0)]
+# script: (period s, roll, pitch, tilt keyframes, shakes)
+_SCRIPTS = {
+    "default": (PERIOD_S, _ROLL, _PITCH, _TILT, _SHAKES),
+    "six-faces": (50.0, _SIX_FACES_ROLL, _SIX_FACES_PITCH, [(0, 0), (50, 0)], []),
+    "axis-map": (25.0, _AXIS_MAP_ROLL, _AXIS_MAP_PITCH, [(0, 0), (25, 0)], []),
+}
 
 
 @dataclass(frozen=True)
@@ -83,13 +119,17 @@ class _Track:
 
 
 class Motion:
-    """The scripted motion, repeating every PERIOD_S; seed None is the nominal script."""
+    """A scripted motion (one of SCRIPTS), repeating every period_s; seed None is the nominal script.
 
-    period_s = PERIOD_S
+    The seed varies only the default script: the calibration scripts' faces must stay exact.
+    """
 
-    def __init__(self, seed: int | None = None):
-        roll, pitch, tilt, shakes = _ROLL, _PITCH, _TILT, _SHAKES
-        if seed is not None:
+    def __init__(self, seed: int | None = None, script: str = "default"):
+        if script not in _SCRIPTS:
+            raise ValueError(f"unknown motion script {script!r}; known: {', '.join(SCRIPTS)}")
+        self.script = script
+        self.period_s, roll, pitch, tilt, shakes = _SCRIPTS[script]
+        if seed is not None and script == "default":
             rng = np.random.default_rng(seed)
             roll, pitch, tilt = _scaled(roll, rng), _scaled(pitch, rng), _scaled(tilt, rng)
             shakes = [(t0, t1, f * rng.uniform(0.9, 1.1), tuple(np.multiply(amp, rng.uniform(0.8, 1.2))))

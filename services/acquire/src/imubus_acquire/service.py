@@ -14,9 +14,10 @@ from imubus_contract import codec, keys
 from imubus_contract.messages import Kind
 from imubus_contract.service import Service, make_parser, setup_logging
 
-from .board import BoardParams
+from .board import BoardParams, misalignment_matrix
 from .formats import DECODER_NAMES
 from .formats.csv_counts import DEFAULT_COLUMNS
+from .motion import SCRIPTS
 from .pacing import Schedule
 from .record import record_csv
 from .serial_source import PortConfigError, SerialSource
@@ -57,6 +58,47 @@ def _volt_pair(text: str) -> tuple[float, float]:
     for v in (xz, yz):
         if not math.isfinite(v) or not 0 <= v <= _BOARD.vref_v:
             raise argparse.ArgumentTypeError(f"a zero-rate voltage must lie in 0..{_BOARD.vref_v} V, got {v}")
+    return xz, yz
+
+
+def _triple(text: str) -> tuple[float, float, float]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 3 or not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(f"expected three numbers X,Y,Z such as 0.03,-0.02,0.05, got {text!r}")
+    return values
+
+
+def _scales(text: str) -> tuple[float, float, float]:
+    values = _triple(text)
+    if not all(0.5 <= v <= 2.0 for v in values):
+        raise argparse.ArgumentTypeError(f"a scale factor must lie in 0.5..2, got {text!r}")
+    return values
+
+
+def _angle(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value) or not 0 <= value <= 45:
+        raise argparse.ArgumentTypeError(f"a misalignment must lie in 0..45 degrees, got {text!r}")
+    return value
+
+
+def _finite(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+    return value
+
+
+def _signs(text: str) -> tuple[int, int]:
+    try:
+        xz, yz = (int(v) for v in text.split(","))
+    except ValueError:
+        xz = yz = 0
+    if xz not in (-1, 1) or yz not in (-1, 1):
+        raise argparse.ArgumentTypeError(f"expected two signs XZ,YZ, each 1 or -1, such as 1,-1, got {text!r}")
     return xz, yz
 
 
@@ -102,14 +144,43 @@ def build_parser() -> argparse.ArgumentParser:
                      help="accelerometer noise, g rms per axis")
     sim.add_argument("--gyro-noise", type=_non_negative_float, default=_BOARD.gyro_noise_dps, metavar="DPS",
                      help="gyro noise, deg/s rms per channel")
+    sim.add_argument("--motion", choices=SCRIPTS, default="default",
+                     help="motion script; default: the 60 s tour of rotations and shaking; six-faces: each "
+                          "face down in turn, held 5 s (for accel-6pos); axis-map: swings about Y, then "
+                          "about X, between level rests (for axis-map)")
+    sim.add_argument("--speed", type=_positive_float, default=1.0, metavar="FACTOR",
+                     help="run simulated time FACTOR times faster than the wall clock (--rate samples per "
+                          "simulated second, rate·FACTOR per wall-clock second)")
+    sim.add_argument("--acc-offset", type=_triple, metavar="X,Y,Z",
+                     default=",".join(f"{v:g}" for v in _BOARD.acc_offset_g),
+                     help="accelerometer offset per axis, g (added to the reading); a list that starts with "
+                          "a minus needs the = form, e.g. --acc-offset=-0.02,0,0.05")
+    sim.add_argument("--acc-scale", type=_scales, metavar="X,Y,Z",
+                     default=",".join(f"{v:g}" for v in _BOARD.acc_scale),
+                     help="accelerometer scale factor per axis (the reading is scale·(misalignment·true) + offset)")
+    sim.add_argument("--acc-misalignment", type=_angle, default=0.0, metavar="DEG",
+                     help="accelerometer axes rotated by DEG degrees about a fixed axis chosen by --seed")
+    sim.add_argument("--gyro-drift", type=_finite, default=_BOARD.gyro_drift_dps_per_min, metavar="DPS_PER_MIN",
+                     help="gyro zero-rate drift: both channels' zero moves by this many deg/s per minute of "
+                          "simulated time, from the true zero at t = 0")
+    sim.add_argument("--gyro-swap", action="store_true",
+                     help="wire the XZ gyro channel to ADC input 4 and the YZ channel to input 3 (counts "
+                          "slots 4 and 3), the opposite of the datasheet board")
+    sim.add_argument("--gyro-invert", type=_signs, metavar="XZ,YZ",
+                     default=",".join(str(v) for v in _BOARD.gyro_channel_invert),
+                     help="extra sign of the XZ and YZ gyro channels, e.g. 1,-1 for a channel mounted flipped "
+                          "(--gyro-invert=-1,1 when the list starts with a minus)")
     return p
 
 
 def make_simulator(args: argparse.Namespace) -> Simulator:
     """The simulator the parsed options describe."""
+    matrix = misalignment_matrix(args.acc_misalignment, args.seed) if args.acc_misalignment else _BOARD.acc_matrix
     params = BoardParams(gyro_zero_rate_v=args.zero_rate_volts, acc_noise_g=args.acc_noise,
-                         gyro_noise_dps=args.gyro_noise)
-    return Simulator(args.rate, args.seed, params)
+                         gyro_noise_dps=args.gyro_noise, acc_offset_g=args.acc_offset, acc_scale=args.acc_scale,
+                         acc_matrix=matrix, gyro_drift_dps_per_min=args.gyro_drift, gyro_swap=args.gyro_swap,
+                         gyro_channel_invert=args.gyro_invert)
+    return Simulator(args.rate, args.seed, params, motion=args.motion)
 
 
 def _await_subscriber(svc: Service, pub: zenoh.Publisher, timeout_s: float) -> None:
@@ -124,17 +195,18 @@ def _await_subscriber(svc: Service, pub: zenoh.Publisher, timeout_s: float) -> N
         svc.log.info("no subscriber on %s yet; publishing anyway", pub.key_expr)
 
 
-def publish_sim(svc: Service, sim: Simulator, batch: int) -> None:
+def publish_sim(svc: Service, sim: Simulator, batch: int, speed: float = 1.0) -> None:
     """Publish the simulator's batches on an absolute schedule until stopped or --duration has elapsed."""
     # Blocking congestion control: a slow link delays samples rather than dropping them.
     options = dict(congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
     raw_pub = svc.session.declare_publisher(keys.raw(svc.device), **options)
     truth_pub = svc.session.declare_publisher(keys.truth(svc.device), **options)
-    svc.detail = {"source": "sim", "rate_hz": sim.rate_hz, "batch": batch, "samples_published": 0,
+    svc.detail = {"source": "sim", "motion": sim.motion.script, "rate_hz": sim.rate_hz, "speed": speed,
+                  "batch": batch, "samples_published": 0,
                   "behind_schedule": 0, "max_late_ms": 0.0}
     svc.ready()
     _await_subscriber(svc, raw_pub, svc.args.wait_subscriber)
-    schedule = Schedule(batch / sim.rate_hz, time.monotonic())
+    schedule = Schedule(batch / (sim.rate_hz * speed), time.monotonic())
     end = math.inf if svc.args.duration is None else schedule.start + svc.args.duration
     last_warning = -math.inf
     try:
@@ -231,7 +303,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         sim = make_simulator(args)
         with Service("acquire", args) as svc:
-            publish_sim(svc, sim, args.batch)
+            publish_sim(svc, sim, args.batch, args.speed)
     except (zenoh.ZError, ValueError) as e:
         setup_logging("acquire", args.log_level).error("%s", e)
         return 1

@@ -11,15 +11,15 @@ DEFAULT_RATE_HZ = 200.0
 
 
 class Simulator:
-    """Samples the scripted motion through the board at rate_hz; one seed fixes motion and noise."""
+    """Samples a scripted motion (motion.SCRIPTS) through the board at rate_hz; one seed fixes motion and noise."""
 
     def __init__(self, rate_hz: float = DEFAULT_RATE_HZ, seed: int = 0, params: BoardParams = BoardParams(),
-                 noise: bool = True):
+                 noise: bool = True, motion: str = "default"):
         if not np.isfinite(rate_hz) or rate_hz <= 0:
             raise ValueError(f"sample rate must be a positive number of Hz, got {rate_hz!r}")
         motion_seq, noise_seq = np.random.SeedSequence(seed).spawn(2)
         self.rate_hz = float(rate_hz)
-        self.motion = Motion(int(motion_seq.generate_state(1)[0]))
+        self.motion = Motion(int(motion_seq.generate_state(1)[0]), motion)
         self.board = Board(params, np.random.default_rng(noise_seq) if noise else None)
         self.seq = 0  # the next sample's sequence number
 
@@ -29,7 +29,7 @@ class Simulator:
         self.seq += n
         t = seq / self.rate_hz
         truth_motion = self.motion.at(t)
-        counts, flags = self.board.counts(*readings(truth_motion.q, truth_motion.omega, truth_motion.acc))
+        counts, flags = self.board.counts(*readings(truth_motion.q, truth_motion.omega, truth_motion.acc), t)
 
         raw = messages.empty(messages.Kind.RAW, n)
         truth = messages.empty(messages.Kind.TRUTH, n)
