@@ -1,0 +1,84 @@
+"""Gyro-bias learning: the correction the accelerometer keeps making is integrated into a bias.
+
+Each step the accelerometer turns Rgyro onto Rest by the small rotation Rest × Rgyro (rad).
+A gyro bias makes that correction persistent and one-signed, so its integral, divided by the
+time constant tau_bias, estimates the bias (a Mahony-style integral term), which is then
+subtracted from the rates before they turn Rest. With the accelerometer's time constant
+tau_acc the loop is a second-order system with damping 0.5·sqrt(tau_bias/tau_acc): tau_bias of
+at least 4·tau_acc keeps it from overshooting, and the bias then settles in about tau_bias.
+Only directions perpendicular to gravity are observable; the bias along the current "up" is
+left alone, and only X and Y are learned unless bias_z is set. The estimate is clamped to bias_max_dps, and a correction faster than that
+bias (a start far off, a disturbance) only counts up to it. On top of starlino_tau.
+"""
+
+import math
+from dataclasses import dataclass
+
+from . import seed_kernels
+from .base import param, register
+from .starlino_dcm import cross
+from .starlino_tau import StarlinoTau, TauParams
+
+
+@dataclass(frozen=True)
+class BiasParams(TauParams):
+    """Parameters of the gyro-bias learning."""
+
+    # 20 s = 20·tau_acc: well damped (0.5·sqrt(20) = 2.2), and slow enough that a linear
+    # acceleration of a second or two moves the bias by only a small fraction of its effect.
+    tau_bias: float = param(20.0, gt=0.0, help="s; time constant of the gyro-bias estimate")
+    # Well above the residual of a start-up zero-rate measurement (a fraction of a deg/s) and the
+    # offset of an uncalibrated MEMS gyro (a few deg/s), yet a bound on what a long disturbance can wind up.
+    bias_max_dps: float = param(5.0, ge=0.0, help="deg/s; the bias estimate is clamped to ± this on each axis")
+    # Off by default: a Z bias moves "up" only while the sensor is tilted, and on a board without
+    # a Z gyro (the seed's, GYRO_Z_ABSENT) a real turn about Z would be learned as one.
+    bias_z: bool = param(False, help="also learn the Z gyro's bias (observable only while the sensor is tilted)")
+
+
+@register
+class StarlinoBias(StarlinoTau):
+    """starlino_tau that learns the gyro bias from its own accelerometer corrections."""
+
+    name = "starlino_bias"
+    Params = BiasParams
+
+    def reset(self) -> None:
+        super().reset()
+        self._gyro_bias = (0.0, 0.0, 0.0)  # rad/s
+
+    @property
+    def bias(self):
+        return self._gyro_bias
+
+    def _rate(self, gyro):
+        b = self._gyro_bias
+        return super()._rate((gyro[0] - b[0], gyro[1] - b[1], gyro[2] - b[2]))
+
+    def _corrected(self, r_gyro, rest, dt: float) -> None:
+        super()._corrected(r_gyro, rest, dt)
+        p = self.params
+        turn = cross(rest, r_gyro)  # the correction, as a rotation vector in the gyro's convention
+        lim = math.radians(p.bias_max_dps)
+        size = math.hypot(*turn)
+        if size > lim * dt:
+            # Faster than any bias believed in: a transient (a start far off, a disturbance),
+            # which would wind the integral up; only the part a bias could explain is counted.
+            turn = tuple(x * (lim * dt / size) for x in turn)
+        b = [min(lim, max(-lim, self._gyro_bias[k] - turn[k] / p.tau_bias)) for k in range(3)]
+        if not p.bias_z:
+            b[2] = self._gyro_bias[2]
+        self._gyro_bias = tuple(b)
+
+    def _kernel_options(self) -> dict:
+        p = self.params
+        return {**super()._kernel_options(), "bias": True, "tau_bias": p.tau_bias,
+                "bias_max": math.radians(p.bias_max_dps), "bias_z": p.bias_z}
+
+    def _state(self):
+        s = super()._state()
+        s[seed_kernels.S_BIAS:seed_kernels.S_BIAS + 3] = self._gyro_bias
+        return s
+
+    def _load_state(self, s) -> None:
+        super()._load_state(s)
+        self._gyro_bias = tuple(s[seed_kernels.S_BIAS:seed_kernels.S_BIAS + 3].tolist())

@@ -1,0 +1,242 @@
+"""The improved seed filters: each beats the faithful one where it should, the batch path equals update()."""
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from imubus_acquire.board import readings
+from imubus_acquire.motion import G0, Motion
+from imubus_contract import csvio, frames
+from imubus_contract.messages import ACC_SATURATED, GYRO_SATURATED, HAS_BIAS, INPUT_REJECTED
+from imubus_fuse import attitude, filters
+
+VARIANTS = ["starlino_dcm", "starlino_tau", "starlino_adaptive", "starlino_bias", "starlino_plus"]
+FAITHFUL = ("starlino", ["w_gyro=10"])
+NAN, INF = math.nan, math.inf
+
+
+def simulate(rate_hz, t0, t1, bias_dps=(0.0, 0.0, 0.0), seed=3):
+    """The simulator's nominal script sampled at rate_hz: t, gyro rad/s (no Z), acc m/s², true up."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(round(t0 * rate_hz), round(t1 * rate_hz)) / rate_hz
+    m = Motion(None).at(t)
+    acc_g, _ = readings(m.q, m.omega, m.acc)
+    acc = (acc_g + rng.normal(0.0, 0.005, acc_g.shape)) * G0  # the board's 0.005 g rms
+    gyro = m.omega + np.radians(bias_dps) + rng.normal(0.0, math.radians(0.2), m.omega.shape)  # 0.2 deg/s rms
+    gyro[:, 2] = 0.0  # the seed's board has no Z gyro (and the script never turns about Z)
+    return t, gyro, acc, frames.up_from_quat(m.q)
+
+
+def errors_deg(name, params, t, gyro, acc, up, in_flags=None):
+    """Inclination error per sample (deg) and the run's Result."""
+    res = attitude.run(filters.create(name, params), t, gyro, acc, in_flags)
+    return np.degrees(frames.angle_between(res.up, up)), res
+
+
+def rms(e):
+    return float(np.sqrt(np.mean(np.square(e))))
+
+
+# -- the batch path is update(), sample by sample ---------------------------------------------------
+def _hostile_stream(seed, n=2500):
+    rng = np.random.default_rng(seed)
+    gyro = rng.normal(0, 3.0, (n, 3))
+    acc = rng.normal(0, 10.0, (n, 3)) + [0, 0, 9.8]
+    dt = rng.uniform(1e-4, 0.05, n)
+    pool = [NAN, INF, -INF, 0.0, 1e308, -1e308, 1e-310]
+    for k in np.flatnonzero(rng.random(n) < 0.1):
+        target = (gyro, acc)[rng.integers(2)]
+        target[k, rng.integers(3)] = pool[rng.integers(len(pool))]
+    dt[rng.random(n) < 0.03] = 0.0
+    dt[rng.random(n) < 0.02] = -0.003
+    dt[rng.random(n) < 0.01] = 3.0  # time jumps: re-initialisation
+    flags = (np.where(rng.random(n) < 0.1, ACC_SATURATED, 0) | np.where(rng.random(n) < 0.1, GYRO_SATURATED, 0))
+    return np.cumsum(dt), gyro, acc, flags.astype(np.uint32)
+
+
+@pytest.mark.parametrize("name", VARIANTS)
+@pytest.mark.parametrize("seed", [0, 1])
+def test_batch_path_equals_update_sample_by_sample(name, seed):
+    t, gyro, acc, in_flags = _hostile_stream(seed)
+    acc_ok, gyro_ok = (in_flags & ACC_SATURATED) == 0, (in_flags & GYRO_SATURATED) == 0
+    live = filters.create(name)
+    ups, flags, biases, t_last = [], [], [], None
+    for i in range(len(t)):
+        dt = 0.0 if t_last is None else t[i] - t_last
+        fl = live.update(gyro[i].tolist(), acc[i].tolist(), dt, bool(acc_ok[i]), bool(gyro_ok[i]))
+        if not fl & INPUT_REJECTED:
+            t_last = t[i]
+        ups.append(live.up)
+        flags.append(fl)
+        biases.append(live.bias or (0.0, 0.0, 0.0))
+    # Through the runner in uneven batches (one sample, many, one, the rest): state carried over.
+    runner = attitude.Runner(filters.create(name))
+    parts = [runner.run(t[a:b], gyro[a:b], acc[a:b], in_flags[a:b])
+             for a, b in [(0, 1), (1, 900), (900, 901), (901, len(t))]]
+    up = np.concatenate([p.up for p in parts])
+    batch_flags = np.concatenate([p.flags for p in parts])
+    assert np.abs(up - np.array(ups)).max() < 1e-9
+    assert np.array_equal(batch_flags, np.array(flags, dtype=np.uint32))
+    assert runner.filter.rejected == live.rejected and sum(live.rejected.values()) > 100
+    if live.bias is not None:
+        bias = np.concatenate([p.bias for p in parts])
+        assert np.all(batch_flags & HAS_BIAS)
+        assert np.abs(bias - np.array(biases)).max() < 1e-9
+    np.testing.assert_allclose(runner.filter.up, live.up, atol=1e-9)
+
+
+# -- starlino_dcm: no blind spot at the horizon ------------------------------------------------------
+def test_dcm_turns_through_the_horizon():
+    # The script's roll 0 -> +120° -> -120° -> 0 (4-20 s, 75 deg/s peak) passes |Rz| < 0.1 four times.
+    t, gyro, acc, up = simulate(100.0, 0.0, 21.0)
+    assert np.sum(np.abs(up[:, 2]) < 0.1) > 50
+    e_seed, _ = errors_deg(*FAITHFUL, t, gyro, acc, up)
+    e_dcm, _ = errors_deg("starlino_dcm", ["w_gyro=10"], t, gyro, acc, up)
+    print(f"roll through the horizon, w_gyro=10: faithful max {e_seed.max():.2f} rms {rms(e_seed):.2f} deg; "
+          f"dcm max {e_dcm.max():.2f} rms {rms(e_dcm):.2f} deg")  # measured 6.35 / 1.08 vs 0.93 / 0.10
+    assert e_seed.max() > 5.0 and e_dcm.max() < 1.5 and rms(e_dcm) < rms(e_seed) / 5
+    # The gyro alone (accelerometer saturated from 4 s) through 0 -> 120°: the faithful filter stops
+    # at the horizon and stays there; the rotation-vector step follows the whole turn.
+    n = 700
+    flags = np.where(t[:n] >= 4.0, ACC_SATURATED, 0).astype(np.uint32)
+    e_seed, _ = errors_deg(*FAITHFUL, t[:n], gyro[:n], acc[:n], up[:n], flags)
+    e_dcm, _ = errors_deg("starlino_dcm", ["w_gyro=10"], t[:n], gyro[:n], acc[:n], up[:n], flags)
+    print(f"gyro only to roll 120°: faithful ends {e_seed[-1]:.2f} deg off, dcm {e_dcm[-1]:.2f}")  # 35.09 vs 0.09
+    assert e_seed[-1] > 25.0 and e_dcm[-1] < 0.5
+
+
+# -- starlino_tau: the same at any sample rate ---------------------------------------------------------
+def _step_response(name, params, rate_hz, seconds=3.0):
+    """Error (deg) every 50 ms after the accelerometer jumps to a 30° tilt the gyro did not see."""
+    n = int(seconds * rate_hz) + 1
+    t = np.arange(n) / rate_hz
+    tilt = math.radians(30.0)
+    acc = np.tile([0.0, math.sin(tilt) * G0, math.cos(tilt) * G0], (n, 1))
+    acc[0] = [0.0, 0.0, G0]
+    res = attitude.run(filters.create(name, params), t, np.zeros((n, 3)), acc)
+    e = np.degrees(frames.angle_between(res.up, acc / G0))
+    return np.interp(np.arange(0.05, seconds, 0.05), t, e)
+
+
+def test_tau_behaves_the_same_at_100_hz_and_1_khz():
+    seed_100, seed_1k = _step_response(*FAITHFUL, 100.0), _step_response(*FAITHFUL, 1000.0)
+    tau_100, tau_1k = _step_response("starlino_tau", [], 100.0), _step_response("starlino_tau", [], 1000.0)
+    print(f"30° step: faithful curves differ by up to {np.abs(seed_100 - seed_1k).max():.2f} deg, "
+          f"tau curves by {np.abs(tau_100 - tau_1k).max():.3f} deg; tau at 1 s: {tau_100[19]:.2f} deg")
+    assert np.abs(seed_100 - seed_1k).max() > 10.0  # measured 18.6
+    assert np.abs(tau_100 - tau_1k).max() < 0.05  # measured 0.004
+    assert tau_100[19] == pytest.approx(30.0 * math.exp(-1.0), rel=0.05)  # tau_acc = 1 s: e^-1 after 1 s
+    # The whole simulator script at both rates: the error curves agree for tau, not for the faithful filter.
+    curves = {}
+    for name, params in (FAITHFUL, ("starlino_tau", [])):
+        for rate in (100.0, 1000.0):
+            t, gyro, acc, up = simulate(rate, 0.0, 60.0)
+            e, _ = errors_deg(name, params, t, gyro, acc, up)
+            curves[name, rate] = np.interp(np.arange(5.0, 60.0, 0.01), t, e)
+    gap_seed = rms(curves["starlino", 100.0] - curves["starlino", 1000.0])
+    gap_tau = rms(curves["starlino_tau", 100.0] - curves["starlino_tau", 1000.0])
+    print(f"simulator script, rms gap between the 100 Hz and 1 kHz error curves: faithful {gap_seed:.2f}, "
+          f"tau {gap_tau:.2f} deg")  # measured 3.58 vs 0.13
+    assert gap_seed > 2.0 and gap_tau < 0.3
+
+
+# -- starlino_adaptive: linear acceleration ---------------------------------------------------------
+def test_adaptive_rides_out_the_shaking():
+    # The script's shaking (48-52 s, 2 Hz, ~1 g horizontal) and bouncing (53-57 s, 1.5 Hz, 0.5 g).
+    t, gyro, acc, up = simulate(200.0, 0.0, 60.0)
+    shaking = (t >= 48.0) & (t < 57.5)
+    figures = {}
+    for name, params in (FAITHFUL, ("starlino_tau", []), ("starlino_adaptive", []), ("starlino_plus", [])):
+        e, _ = errors_deg(name, params, t, gyro, acc, up)
+        figures[name] = rms(e[shaking])
+    print("shaking, rms deg: " + ", ".join(f"{k} {v:.2f}" for k, v in figures.items()))  # 11.28, 1.03, 0.17, 0.07
+    assert figures["starlino_adaptive"] < figures["starlino_tau"] / 3 < figures["starlino"] / 10
+    assert figures["starlino_plus"] <= figures["starlino_adaptive"] < 0.4
+
+
+def test_adaptive_on_a_synthetic_linear_acceleration():
+    # Level sensor, 0.5 g horizontal at 1 Hz for 6 s: the specific force is up + a_lin/g.
+    rate = 200.0
+    t = np.arange(int(10 * rate)) / rate
+    rng = np.random.default_rng(5)
+    lin = np.where((t > 2) & (t < 8), 0.5 * np.sin(2 * np.pi * (t - 2)), 0.0)
+    acc = np.column_stack([lin, np.zeros_like(t), np.ones_like(t)]) * G0 + rng.normal(0, 0.005 * G0, (len(t), 3))
+    gyro = rng.normal(0, math.radians(0.2), (len(t), 3))
+    up = np.tile([0.0, 0.0, 1.0], (len(t), 1))
+    window = (t > 2) & (t < 9)
+    figures = {name: rms(errors_deg(name, params, t, gyro, acc, up)[0][window])
+               for name, params in (FAITHFUL, ("starlino_tau", []), ("starlino_adaptive", []))}
+    print("0.5 g at 1 Hz, rms deg: " + ", ".join(f"{k} {v:.2f}" for k, v in figures.items()))  # 16.8, 3.11, 1.16
+    assert figures["starlino_adaptive"] < figures["starlino_tau"] / 2 < figures["starlino"] / 8
+
+
+# -- starlino_bias: a constant gyro bias ---------------------------------------------------------------
+def test_bias_is_learned_and_lowers_the_error():
+    # 1 deg/s on X and Y for three periods of the script (rotations, shaking, rests) at 100 Hz.
+    t, gyro, acc, up = simulate(100.0, 0.0, 180.0, bias_dps=(1.0, 1.0, 0.0))
+    last = t >= 120.0
+    figures = {}
+    for name, params in (FAITHFUL, ("starlino_tau", []), ("starlino_plus", []), ("starlino_bias", [])):
+        e, res = errors_deg(name, params, t, gyro, acc, up)
+        figures[name] = rms(e[last])
+    estimate = np.degrees(res.bias)
+    print("1 deg/s bias, last minute rms deg: " + ", ".join(f"{k} {v:.2f}" for k, v in figures.items())
+          + f"; estimate at 60 s {estimate[6000].round(3)}, at the end {estimate[-1].round(3)} deg/s")
+    # measured 3.37, 1.32, 0.18 (plus), 0.43; estimate (0.90, 0.89, 0) at 60 s, (0.995, 1.000, 0) at 180 s
+    assert np.all(res.flags & HAS_BIAS)
+    np.testing.assert_allclose(estimate[-1], [1.0, 1.0, 0.0], atol=0.05)
+    assert np.all(np.abs(estimate[6000, :2] - 1.0) < 0.2)  # settles in about tau_bias = 20 s
+    assert figures["starlino_bias"] < figures["starlino_tau"] / 2 < figures["starlino"] / 4
+    assert figures["starlino_plus"] < figures["starlino_bias"]
+
+
+def test_bias_estimate_is_clamped():
+    # A wrong accelerometer (a constant 45° lie the gyro contradicts) cannot wind the bias beyond its bound.
+    n = 20_000
+    t = np.arange(n) * 0.01
+    acc = np.tile([0.0, G0 * math.sin(0.8), G0 * math.cos(0.8)], (n, 1))
+    gyro = np.tile([0.3, 0.0, 0.0], (n, 1))  # a real 17 deg/s turn the accelerometer never shows
+    res = attitude.run(filters.create("starlino_bias", ["bias_max_dps=2"]), t, gyro, acc)
+    assert np.abs(np.degrees(res.bias)).max() == pytest.approx(2.0)
+
+
+# -- the BROAD trials ---------------------------------------------------------------------------------
+BROAD = Path(__file__).resolve().parents[2] / "shared" / "data" / "broad"
+FILES = ["02_undisturbed_slow_rotation_B.csv", "07_undisturbed_fast_rotation_B.csv",
+         "15_undisturbed_fast_translation_A.csv", "25_disturbed_tapping_B.csv"]
+# Inclination RMSE during motion (deg) each variant must stay under, with its defaults; measured:
+# faithful (w_gyro = 10) 3.04 / 16.07 / 60.98 / 10.37, VQF 6D 0.43 / 1.02 / 0.47 / 0.38.
+BOUNDS = {
+    "starlino_dcm": (2.8, 14.5, 61.0, 10.5),  # measured 2.67 / 14.01 / 60.77 / 10.36 (w_gyro = 10 too)
+    "starlino_tau": (0.7, 2.3, 9.0, 3.0),  # 0.59 / 1.99 / 8.02 / 2.62
+    "starlino_adaptive": (0.8, 2.3, 6.5, 2.8),  # 0.67 / 2.04 / 5.83 / 2.48
+    "starlino_bias": (0.6, 2.3, 11.0, 2.9),  # 0.51 / 2.05 / 9.89 / 2.60
+    "starlino_plus": (0.86, 2.04, 0.94, 0.76),  # 0.48 / 1.25 / 0.74 / 0.52: within 2x of VQF
+}
+
+
+@pytest.fixture(scope="module")
+def broad():
+    if not all((BROAD / f).exists() for f in FILES):
+        pytest.skip(f"the BROAD trials are not in {BROAD}")
+    data = []
+    for f in FILES:
+        d = csvio.read_columns(BROAD / f, ["t", "ax", "ay", "az", "gx", "gy", "gz", "qw", "qx", "qy", "qz", "moving"])
+        q = np.column_stack([d["qw"], d["qx"], d["qy"], d["qz"]])
+        scored = (d["moving"] == 1) & np.all(np.isfinite(q), axis=1)
+        data.append((d["t"], np.column_stack([d["gx"], d["gy"], d["gz"]]),
+                     np.column_stack([d["ax"], d["ay"], d["az"]]), scored, frames.up_from_quat(q[scored])))
+    return data
+
+
+@pytest.mark.parametrize("name", VARIANTS)
+def test_broad_inclination_during_motion(name, broad):
+    figures = []
+    for t, gyro, acc, scored, up in broad:
+        res = attitude.run(filters.create(name), t, gyro, acc)
+        figures.append(rms(np.degrees(frames.angle_between(res.up[scored], up))))
+    print(f"{name} BROAD RMSE during motion: " + " / ".join(f"{x:.2f}" for x in figures))
+    for f, x, bound in zip(FILES, figures, BOUNDS[name]):
+        assert x <= bound, f"{name} {f}: {x:.2f} deg > {bound}"
