@@ -146,7 +146,12 @@ def test_runner_outputs_are_unit_and_finite(name):
     rec = attitude.records(res)
     for field in rec.dtype.names:
         assert np.all(np.isfinite(rec[field])), field
-    assert np.array_equal((res.flags & ACC_IGNORED) != 0, ~trusted & ((res.flags & INPUT_REJECTED) == 0))
+    # An untrusted accelerometer is always ignored; a filter may also ignore a trusted one (its own
+    # linear-acceleration gate), but never on a rejected sample, which changes nothing at all.
+    ignored = (res.flags & ACC_IGNORED) != 0
+    accepted = (res.flags & INPUT_REJECTED) == 0
+    assert np.array_equal(ignored & ~trusted, ~trusted & accepted)
+    assert not np.any(ignored & ~accepted)
 
 
 def _static(n, up_true, seed=0, start=None):

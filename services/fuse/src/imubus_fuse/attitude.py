@@ -34,23 +34,28 @@ class Runner:
     def run(self, t, gyro, acc, in_flags=None) -> Result:
         """Fuse N samples: t (N,) in s (float) or ns (integer), gyro (N, 3) rad/s, acc (N, 3) m/s².
 
-        in_flags (N,) are the samples' own flags: an ACC_SATURATED sample does not use its accelerometer.
+        in_flags (N,) are the samples' own flags: an ACC_SATURATED sample does not use its
+        accelerometer, a GYRO_SATURATED one does not use its gyro.
         """
         t = np.asarray(t)
         scale = 1e-9 if np.issubdtype(t.dtype, np.integer) else 1.0
         n = len(t)
-        trusted = (np.ones(n, dtype=bool) if in_flags is None
-                   else (np.asarray(in_flags, dtype=np.uint32) & ACC_SATURATED) == 0)
+        in_flags = np.zeros(n, dtype=np.uint32) if in_flags is None else np.asarray(in_flags, dtype=np.uint32)
+        acc_ok = (in_flags & ACC_SATURATED) == 0
+        gyro_ok = (in_flags & GYRO_SATURATED) == 0
         f = self.filter
+        if hasattr(f, "run_batch"):
+            return self._run_batch(t, scale, gyro, acc, acc_ok, gyro_ok)
         update = f.update
         ups, qs, biases = [], [], []
         flags = np.zeros(n, dtype=np.uint32)
         t_last = self._t_last
         # Python scalars: per-sample numpy indexing would cost more than the filter itself.
-        for i, (ti, g, a, ok) in enumerate(zip(t.tolist(), np.asarray(gyro, dtype=float).tolist(),
-                                               np.asarray(acc, dtype=float).tolist(), trusted.tolist())):
+        for i, (ti, g, a, a_ok, g_ok) in enumerate(zip(t.tolist(), np.asarray(gyro, dtype=float).tolist(),
+                                                       np.asarray(acc, dtype=float).tolist(), acc_ok.tolist(),
+                                                       gyro_ok.tolist())):
             dt = 0.0 if t_last is None else (ti - t_last) * scale
-            fl = update(g, a, dt, ok)
+            fl = update(g, a, dt, a_ok, g_ok)
             if not fl & INPUT_REJECTED:
                 t_last = ti
             flags[i] = fl
@@ -66,6 +71,25 @@ class Runner:
         for i, b in biases:
             bias[i] = b
         return Result(up=up, q=q, bias=bias, flags=flags)
+
+    def _run_batch(self, t, scale, gyro, acc, acc_ok, gyro_ok) -> Result:
+        """The filter's own batch path, equal to update() per sample; it gets dt since the previous sample."""
+        n = len(t)
+        prev = np.empty_like(t)
+        prev[1:] = t[:-1]
+        if n:
+            prev[0] = t[0] if self._t_last is None else self._t_last
+        out = self.filter.run_batch(np.asarray(gyro, dtype=float).reshape(n, 3), np.asarray(acc, dtype=float).reshape(n, 3),
+                                    (t - prev) * scale, acc_ok, gyro_ok)
+        flags = np.asarray(out["flags"], dtype=np.uint32)
+        accepted = np.flatnonzero((flags & INPUT_REJECTED) == 0)
+        if len(accepted):
+            self._t_last = t[accepted[-1]].item()
+        bias = np.zeros((n, 3))
+        if out["bias"] is not None:
+            has = (flags & HAS_BIAS) != 0
+            bias[has] = out["bias"][has]
+        return Result(up=out["up"], q=out["q"], bias=bias, flags=flags)
 
 
 def run(filter: Filter, t, gyro, acc, in_flags=None) -> Result:
