@@ -3,7 +3,7 @@
 import argparse
 import sys
 
-from . import up
+from . import evaluate, up
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -14,7 +14,10 @@ def main(argv: list[str] | None = None) -> int:
                "imubus-fuse, imubus-viz (see their --help).")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
     up.add_parser(commands)
+    evaluate.add_parser(commands)
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
+    args.argv = argv  # the command as typed, for the reports that say how they were made
     if args.command is None:
         parser.print_help()
         return 2

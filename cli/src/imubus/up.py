@@ -52,7 +52,9 @@ def add_parser(commands) -> None:
     p.add_argument("--device", default="imu0", help="device name, the <device> in imu/<device>/...")
     p.add_argument("--profile", default="acc_gyro",
                    help="board profile calibrate converts the counts with (see imubus-calibrate --help)")
-    p.add_argument("--algorithm", default="starlino", help="fusion algorithm of the fuse service")
+    p.add_argument("--algorithm", default="starlino", metavar="NAME[,NAME...]",
+                   help="fusion algorithm(s) of the fuse service: one name, a comma-separated list run side "
+                        "by side (one attitude key each), or 'all'; the progress line shows the first")
     p.add_argument("--viz", choices=["auto", "spawn", "web", "save", "none"], default="auto",
                    help="viewer: auto = a local viewer where there is a display, else the web viewer; "
                         "save = only the --rrd file; none = no viz service")
@@ -101,6 +103,18 @@ def plan(args: argparse.Namespace) -> list[tuple[str, list[str]]]:
     return procs
 
 
+def first_algorithm(text: str) -> str:
+    """The algorithm the progress line follows: the first of the list ('all': the first registered)."""
+    from imubus_fuse import filters  # the registry; only its names are needed here
+
+    names = filters.names() if text.strip() == "all" else [n.strip() for n in text.split(",") if n.strip()]
+    unknown = [n for n in names if n not in filters.names()]
+    if not names or unknown:
+        raise ValueError(f"--algorithm {text!r}: unknown {', '.join(unknown) or 'empty list'}; "
+                         f"available: {', '.join(filters.names())}, or all")
+    return names[0]
+
+
 def _die_with_parent() -> None:
     """In the child: get SIGTERM if the supervisor dies, and leave the terminal's process group."""
     os.setsid()
@@ -114,6 +128,7 @@ class Monitor:
     """Watches the pipeline over Zenoh: which services are alive and the latest attitude."""
 
     def __init__(self, sess: zenoh.Session, device: str, algorithm: str):
+        self.algorithm = algorithm
         self.alive: set[str] = set()
         self.latest: dict[str, np.ndarray] = {}
         self.status: dict[str, dict] = {}
@@ -153,8 +168,8 @@ class Monitor:
             att, truth = self.latest.get(Kind.ATTITUDE.name), self.latest.get(Kind.TRUTH.name)
             acq = self.status.get("acquire", {})
         if att is None:
-            return "waiting for attitude..."
-        text = f"t={att['t_sensor_ns'] / 1e9:7.2f}s  roll {np.degrees(att['roll']):7.1f}°  " \
+            return f"waiting for attitude ({self.algorithm})..."
+        text = f"{self.algorithm} t={att['t_sensor_ns'] / 1e9:7.2f}s  roll {np.degrees(att['roll']):7.1f}°  " \
                f"pitch {np.degrees(att['pitch']):7.1f}°"
         if truth is not None:
             r, p = roll_pitch_from_up(truth["up"])
@@ -254,11 +269,16 @@ def run(args: argparse.Namespace) -> int:
     if args.source == "serial" and not args.port:
         print("imubus up: --source serial needs --port PORT (e.g. /dev/ttyUSB0)", file=sys.stderr)
         return 2
+    try:
+        shown = first_algorithm(args.algorithm)
+    except ValueError as e:
+        print(f"imubus up: {e}", file=sys.stderr)
+        return 2
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     rendezvous = _open_rendezvous(args.zenoh_port)
-    monitor = Monitor(rendezvous, args.device, args.algorithm)
+    monitor = Monitor(rendezvous, args.device, shown)
     procs = plan(args)
     children: list[tuple[str, subprocess.Popen]] = []
     started = time.monotonic()

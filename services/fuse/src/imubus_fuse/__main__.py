@@ -10,8 +10,11 @@ from imubus_contract.service import make_parser
 from . import filters, offline
 
 DESCRIPTION = ("Fuse calibrated IMU samples into attitude. Live (default): subscribe to "
-               "imu/<device>/calibrated and publish imu/<device>/attitude/<algorithm>. "
-               "Offline (--input): read a CSV of calibrated samples and write a CSV of attitude.")
+               "imu/<device>/calibrated and publish imu/<device>/attitude/<algorithm> for each algorithm "
+               "of --algorithm, side by side, each in its own worker with its own queue. "
+               "Offline (--input): read a CSV of calibrated samples and write a CSV of attitude "
+               "with one algorithm (run once per algorithm, or use `imubus eval` to compare several).")
+ALL = "all"
 
 
 class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
@@ -28,10 +31,18 @@ def build_parser() -> argparse.ArgumentParser:
     # One line on stderr, no usage dump: errors must be easy to read in logs and scripts.
     p.error = lambda message: p.exit(2, f"{p.prog}: error: {message} (see --help)\n")
     g = p.add_argument_group("fusion")
-    g.add_argument("--algorithm", default="starlino", choices=filters.names(),
-                   help="fusion algorithm")
+    g.add_argument("--algorithm", default="starlino", metavar="NAME[,NAME...]",
+                   help=f"fusion algorithm, a comma-separated list of them, or '{ALL}' "
+                        f"(available: {', '.join(filters.names())})")
     g.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
-                   help="set an algorithm parameter (repeatable); see the list below")
+                   help="set an algorithm parameter (repeatable); with several algorithms write "
+                        "ALG.NAME=VALUE; see the list below")
+    g.add_argument("--queue-batches", type=_positive_int, default=256, metavar="N",
+                   help="live: batches each algorithm may have waiting; when it falls further behind, "
+                        "its oldest queued batch is dropped (counted) so the others are not held up")
+    g.add_argument("--max-failures", type=_non_negative_int, default=10, metavar="N",
+                   help="live: an algorithm that raises is restarted from reset; after N failures it is "
+                        "disabled for the rest of the run (0: never disabled)")
     g.add_argument("--list-algorithms", action="store_true",
                    help="print the available algorithm names, comma-separated, and exit")
     o = p.add_argument_group("offline", "process a file instead of the bus")
@@ -40,6 +51,64 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--output", metavar="ATT.csv",
                    help="CSV of attitude to write (with --input): columns t,qw,qx,qy,qz,rx,ry,rz")
     return p
+
+
+def _positive_int(text: str) -> int:
+    value = _non_negative_int(text)
+    if value == 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be at least 1")
+    return value
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must not be negative")
+    return value
+
+
+def algorithm_names(text: str) -> list[str]:
+    """The names in an --algorithm value ('all' or a comma list); ValueError naming the valid ones."""
+    available = filters.names()
+    if text.strip() == ALL:
+        return available
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    unknown = [n for n in names if n not in available]
+    if not names or unknown:
+        shown = ", ".join(repr(n) for n in unknown) or repr(text)
+        raise ValueError(f"argument --algorithm: invalid choice: {shown} (choose from {', '.join(available)}, "
+                         f"'{ALL}', or a comma-separated list)")
+    repeated = sorted({n for n in names if names.count(n) > 1})
+    if repeated:
+        raise ValueError(f"argument --algorithm: {', '.join(repeated)} given twice (one key per algorithm)")
+    return names
+
+
+def create_filters(names: list[str], assignments: list[str]) -> list[filters.Filter]:
+    """One filter per name; 'ALG.NAME=VALUE' goes to ALG, a bare 'NAME=VALUE' needs a single algorithm."""
+    per_algorithm: dict[str, list[str]] = {n: [] for n in names}
+    for item in assignments:
+        lhs, sep, _ = item.partition("=")
+        algorithm, dot, param = lhs.strip().rpartition(".")
+        if sep and dot:
+            if algorithm not in per_algorithm:
+                raise ValueError(f"--param {item}: {algorithm!r} is not among the algorithms run "
+                                 f"({', '.join(names)})")
+            per_algorithm[algorithm].append(item.strip()[len(algorithm) + 1:])
+        elif len(names) == 1:
+            per_algorithm[names[0]].append(item)
+        else:
+            raise ValueError(f"--param {item}: with several algorithms, name the one it is for: ALG.NAME=VALUE")
+    made = []
+    for name, items in per_algorithm.items():
+        try:
+            made.append(filters.create(name, items))
+        except ValueError as e:
+            raise ValueError(f"{name}: {e}") from None
+    return made
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -57,14 +126,17 @@ def main(argv: list[str] | None = None) -> int:
     if args.input is None and args.output is not None:
         return fail("--output needs --input (live mode publishes on the bus)")
     try:
-        filt = filters.create(args.algorithm, args.param)
+        chosen = create_filters(algorithm_names(args.algorithm), args.param)
     except ValueError as e:
-        return fail(f"{args.algorithm}: {e}")
+        return fail(str(e))
     if args.input is not None:
         if args.output is None:
             return fail("--input needs --output")
+        if len(chosen) != 1:
+            return fail("offline fusion runs one algorithm per file: give one --algorithm "
+                        "(or compare several with `imubus eval`)")
         try:
-            summary = offline.fuse_file(filt, args.input, args.output)
+            summary = offline.fuse_file(chosen[0], args.input, args.output)
         except CsvError as e:
             return fail(str(e))
         except OSError as e:
@@ -73,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     from . import service  # zenoh is only needed live
 
-    return service.serve(args, [filt])
+    return service.serve(args, chosen)
 
 
 if __name__ == "__main__":

@@ -1,53 +1,206 @@
-"""Live fusion: calibrated batches in on imu/<device>/calibrated, attitude batches out per algorithm."""
+"""Live fusion: calibrated batches in on imu/<device>/calibrated, attitude batches out per algorithm.
+
+Several algorithms share one subscription. Each runs in its own worker thread fed by its own
+bounded queue, so a slow algorithm loses batches (the oldest, counted) instead of holding up the
+subscriber, and an algorithm that raises is counted, logged and restarted from reset (disabled
+after --max-failures failures) while the others keep publishing.
+"""
 
 import dataclasses
 import threading
+import time
+from collections import deque
 
 import zenoh
 from imubus_contract import codec, keys
 from imubus_contract.codec import CodecError
-from imubus_contract.messages import Kind
+from imubus_contract.messages import GAP, Kind
 from imubus_contract.service import Service
 
 from . import attitude
 from .filters import Filter
 
+STOP_DRAIN_S = 5.0  # at shutdown, how long the workers may take to fuse what is still queued
+
+
+class BatchQueue:
+    """A bounded FIFO of batches: putting into a full queue drops the oldest batch and returns it."""
+
+    def __init__(self, capacity: int):
+        if capacity < 1:
+            raise ValueError(f"a queue needs room for at least one batch, not {capacity}")
+        self._items: deque = deque()
+        self._capacity = capacity
+        self._cond = threading.Condition()
+
+    def put(self, item):
+        """Append item; return the batch dropped to make room, or None."""
+        with self._cond:
+            dropped = self._items.popleft() if len(self._items) >= self._capacity else None
+            self._items.append(item)
+            self._cond.notify()
+        return dropped
+
+    def get(self, timeout: float):
+        """The oldest item, or None after timeout seconds with nothing queued."""
+        with self._cond:
+            if not self._items:
+                self._cond.wait(timeout)
+            return self._items.popleft() if self._items else None
+
+    def __len__(self) -> int:
+        with self._cond:
+            return len(self._items)
+
+
+class Handoff:
+    """Counts a batch into the service's counters once every pipeline has finished with it."""
+
+    def __init__(self, svc: Service, batch, pipelines: int, on_done):
+        self.batch = batch
+        self._svc = svc
+        self._left = pipelines
+        self._lock = threading.Lock()
+        self._on_done = on_done
+
+    def done(self) -> None:
+        """One pipeline has fused, dropped or failed this batch."""
+        with self._lock:
+            self._left -= 1
+            last = self._left == 0
+        if last:
+            # After the pipelines' own figures are in the status detail, so a report that shows
+            # these samples counted also shows what became of them.
+            self._on_done()
+            self._svc.count("samples", len(self.batch))
+            self._svc.count("batches")
+
 
 class Pipeline:
-    """One algorithm on the bus: its filter, the runner keeping time across batches, its publisher."""
+    """One algorithm on the bus: its filter, runner, publisher, queue and worker thread."""
 
-    def __init__(self, svc: Service, filt: Filter):
+    def __init__(self, svc: Service, filt: Filter, queue_batches: int, max_failures: int, on_change):
+        self.svc = svc
         self.filter = filt
+        self.name = filt.name
         self.runner = attitude.Runner(filt)
         self.key = keys.attitude(svc.device, filt.name)
         self.publisher = svc.session.declare_publisher(self.key, congestion_control=zenoh.CongestionControl.BLOCK)
+        self.queue = BatchQueue(queue_batches)
+        self.max_failures = max_failures
+        self.on_change = on_change
+        self.state = "running"
         self.samples = 0
+        self.batches = 0
+        self.dropped_batches = 0
+        self.dropped_samples = 0
+        self.failures = 0
+        self.failed_samples = 0
+        self.last_error = ""
+        self._gap = False  # a batch was dropped: flag the next published sample GAP
+        self._stopping = threading.Event()
+        self.thread = threading.Thread(target=self._work, name=f"fuse-{self.name}", daemon=True)
 
-    def process(self, batch) -> None:
-        """Fuse one CALIBRATED batch and publish its ATTITUDE batch."""
-        flags = batch["flags"]
-        result = self.runner.run(batch["t_sensor_ns"], batch["gyro"], batch["acc"], flags)
-        self.publisher.put(codec.encode(Kind.ATTITUDE, attitude.records(result, batch)))
+    def start(self) -> None:
+        self.thread.start()
+
+    def offer(self, handoff: Handoff) -> None:
+        """Queue a batch for this algorithm (from the subscriber's thread; never blocks on the filter)."""
+        if self.state != "running":
+            self.svc.drop(f"{self.name}_disabled", f"{self.name} is disabled: {self.last_error}", len(handoff.batch))
+            handoff.done()
+            return
+        dropped = self.queue.put(handoff)
+        if dropped is not None:
+            self.dropped_batches += 1
+            self.dropped_samples += len(dropped.batch)
+            self._gap = True
+            self.svc.drop(f"{self.name}_queue_full", f"{self.name} is slower than its input: dropped the oldest "
+                          f"queued batch ({len(dropped.batch)} samples)", len(dropped.batch))
+            dropped.done()
+
+    def stop(self) -> None:
+        """Let the worker fuse what is queued, then end."""
+        self._stopping.set()
+
+    def _work(self) -> None:
+        while True:
+            handoff = self.queue.get(0.1)
+            if handoff is None:
+                if self._stopping.is_set():
+                    return
+                continue
+            try:
+                if self.state == "running":
+                    self._process(handoff.batch)
+            finally:
+                self.on_change()
+                handoff.done()
+
+    def _process(self, batch) -> None:
+        try:
+            result = self.runner.run(batch["t_sensor_ns"], batch["gyro"], batch["acc"], batch["flags"])
+            records = attitude.records(result, batch)
+        except Exception as e:  # the algorithm's own fault: it must not take the service down
+            self._failed(batch, e)
+            return
+        if self._gap:
+            records["flags"][0] |= GAP
+            self._gap = False
+        self.publisher.put(codec.encode(Kind.ATTITUDE, records))
+        self.svc.observe_latency(batch["t_host_ns"])
         self.samples += len(batch)
+        self.batches += 1
+
+    def _failed(self, batch, error: Exception) -> None:
+        """Count and log the failure; restart the algorithm from reset, or disable it after max_failures."""
+        self.failures += 1
+        self.failed_samples += len(batch)
+        self.last_error = f"{type(error).__name__}: {error}"
+        self.svc.drop(f"{self.name}_failed", f"{self.name} raised on a batch of {len(batch)} samples "
+                      f"(failure {self.failures}): {self.last_error}", len(batch))
+        if self.failures == 1:
+            self.svc.log.error("%s failed", self.name, exc_info=error)
+        if self.max_failures and self.failures >= self.max_failures:
+            self.state = "disabled"
+            self.svc.log.error("%s disabled after %d failures; the other algorithms carry on",
+                               self.name, self.failures)
+            return
+        try:
+            self.runner = attitude.Runner(self.filter)  # resets the filter: it starts again from the next sample
+            self._gap = True
+        except Exception as e:
+            self.state = "disabled"
+            self.svc.log.error("%s disabled: its reset raised %s: %s", self.name, type(e).__name__, e)
 
     def status(self) -> dict:
         """Parameters and counts for the status report."""
-        return {"key": self.key, "params": dataclasses.asdict(self.filter.params), "samples": self.samples,
+        return {"key": self.key, "state": self.state, "params": dataclasses.asdict(self.filter.params),
+                "samples": self.samples, "batches": self.batches, "queued_batches": len(self.queue),
+                "dropped_batches": self.dropped_batches, "dropped_samples": self.dropped_samples,
+                "failures": self.failures, "failed_samples": self.failed_samples, "last_error": self.last_error,
                 "rejected": dict(self.filter.rejected)}
 
 
 def serve(args, filters: list[Filter]) -> int:
     """Run until stopped; one pipeline per filter, all fed from the same subscription."""
+    queue_batches = getattr(args, "queue_batches", 256)
+    max_failures = getattr(args, "max_failures", 10)
     with Service("fuse", args) as svc:
-        pipelines = [Pipeline(svc, f) for f in filters]
-        lock = threading.Lock()  # the filters are stateful: one batch at a time
-        closed = False
+        report_lock = threading.Lock()
+        pipelines: list[Pipeline] = []
 
         def report():
-            svc.detail = {"algorithm": ",".join(p.filter.name for p in pipelines),
-                          "algorithms": {p.filter.name: p.status() for p in pipelines}}
+            with report_lock:
+                svc.detail = {"algorithm": ",".join(p.name for p in pipelines),
+                              "algorithms": {p.name: p.status() for p in pipelines}}
+
+        pipelines.extend(Pipeline(svc, f, queue_batches, max_failures, report) for f in filters)
+        closed = threading.Event()
 
         def on_sample(sample: zenoh.Sample) -> None:
+            if closed.is_set():
+                return
             try:
                 _, batch = codec.decode(sample.payload.to_bytes(), expected=Kind.CALIBRATED)
             except CodecError as e:
@@ -56,25 +209,30 @@ def serve(args, filters: list[Filter]) -> int:
             if len(batch) == 0:
                 svc.count("empty_batches")
                 return
-            with lock:
-                if closed:
-                    return
-                for p in pipelines:
-                    p.process(batch)
-                svc.count("samples", len(batch))
-                svc.count("batches")
-                svc.observe_latency(batch["t_host_ns"])
-                report()
+            handoff = Handoff(svc, batch, len(pipelines), report)
+            for p in pipelines:
+                p.offer(handoff)
 
         report()
+        for p in pipelines:
+            p.start()
         sub = svc.session.declare_subscriber(keys.calibrated(svc.device), on_sample)
-        svc.log.info("fusing %s -> %s", keys.calibrated(svc.device), ", ".join(p.key for p in pipelines))
+        svc.log.info("fusing %s -> %s (a queue of %d batches each)", keys.calibrated(svc.device),
+                     ", ".join(p.key for p in pipelines), queue_batches)
         try:
             svc.wait()
         finally:
             sub.undeclare()
-            with lock:  # let a batch in flight finish before its publisher goes
-                closed = True
-                for p in pipelines:
+            closed.set()
+            for p in pipelines:
+                p.stop()
+            deadline = time.monotonic() + STOP_DRAIN_S
+            for p in pipelines:
+                p.thread.join(max(0.0, deadline - time.monotonic()))
+                if p.thread.is_alive():
+                    svc.log.warning("%s did not finish its %d queued batches within %.0f s; leaving them",
+                                    p.name, len(p.queue), STOP_DRAIN_S)
+                else:
                     p.publisher.undeclare()
+            report()
     return 0
