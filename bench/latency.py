@@ -112,8 +112,9 @@ class Processes:
         env["PYTHONUNBUFFERED"] = "1"
         env["PYTHONFAULTHANDLER"] = "1"  # SIGABRT on a stuck child dumps its threads into its log
         with open(path, "wb") as out:
+            # In the log folder, so whatever a service saves (calibrate's calibrations) goes with it.
             proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
-                                    env=env, start_new_session=True)
+                                    env=env, cwd=self.log_dir, start_new_session=True)
         self.children.append((name, proc, path))
 
     def dead(self) -> list[str]:
