@@ -14,6 +14,8 @@ from statistics import median
 
 import pytest
 
+from imubus_acquire.formats import make_decoder
+
 REPO = Path(__file__).resolve().parents[1]
 FIRMWARE = REPO / "firmware"
 HOST = FIRMWARE / "host"
@@ -118,11 +120,8 @@ def check_schedule(samples, period_us: int, frames: bool, jitter_us: int = SLOT_
 
 def check_project_decoder(fmt: str, data: bytes, samples, n: int):
     """The acquire service's own decoder (and auto) reads the stream with no error."""
-    formats = pytest.importorskip("imubus_acquire.formats")
-    if fmt not in getattr(formats, "FORMATS", {}) or not hasattr(formats, "make_decoder"):
-        pytest.skip(f"imubus_acquire.formats has no {fmt} decoder yet")
     for name in (fmt, "auto"):
-        dec = formats.make_decoder(name)
+        dec = make_decoder(name)
         got = []
         for i in range(0, len(data), 61):  # a USB read hands over arbitrary chunks
             got += dec.feed(bytes(data[i:i + 61]))
