@@ -233,8 +233,7 @@ def help_texts():
 @pytest.mark.parametrize("svc", SERVICES)
 def test_every_flag_and_choice_is_accepted(services, help_texts, svc):
     text = help_texts[svc]
-    if text is None:
-        pytest.skip(f"imubus_{svc} --help does not run yet")
+    assert text is not None, f"python -m imubus_{svc} --help failed"
     argv = argv_of(services[svc])
     flags = [w.split("=", 1)[0] for w in argv[1:] if w.startswith("--")]
     assert flags, "the command passes options"
