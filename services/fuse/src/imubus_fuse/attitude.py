@@ -1,5 +1,6 @@
 """Run a filter over a batch of samples and fill ATTITUDE records from its outputs (pure, no I/O)."""
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,6 +32,13 @@ class Runner:
         filter.reset()  # the first sample of a run initialises
         self._t_last = None
 
+    def _without_z_gyro(self) -> None:
+        """The stream has no Z gyro: a filter that can treat that rate as unknown is told so."""
+        f = self.filter
+        if getattr(f.params, "gyro_z_absent", None) is False:
+            f.params = dataclasses.replace(f.params, gyro_z_absent=True)
+            f.reset()
+
     def run(self, t, gyro, acc, in_flags=None) -> Result:
         """Fuse N samples: t (N,) in s (float) or ns (integer), gyro (N, 3) rad/s, acc (N, 3) m/s².
 
@@ -43,6 +51,8 @@ class Runner:
         in_flags = np.zeros(n, dtype=np.uint32) if in_flags is None else np.asarray(in_flags, dtype=np.uint32)
         acc_ok = (in_flags & ACC_SATURATED) == 0
         gyro_ok = (in_flags & GYRO_SATURATED) == 0
+        if self._t_last is None and n and in_flags[0] & GYRO_Z_ABSENT:
+            self._without_z_gyro()
         f = self.filter
         if hasattr(f, "run_batch"):
             return self._run_batch(t, scale, gyro, acc, acc_ok, gyro_ok)
