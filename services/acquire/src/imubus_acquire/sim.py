@@ -8,6 +8,9 @@ from .board import Board, BoardParams, readings
 from .motion import Motion
 
 DEFAULT_RATE_HZ = 200.0
+# Samples are computed this far ahead (s): one vectorised call costs about as much as one sample,
+# so a 1 kHz stream published a sample at a time would otherwise spend most of its CPU here.
+AHEAD_S = 0.1
 
 
 class Simulator:
@@ -21,10 +24,21 @@ class Simulator:
         self.rate_hz = float(rate_hz)
         self.motion = Motion(int(motion_seq.generate_state(1)[0]), motion)
         self.board = Board(params, np.random.default_rng(noise_seq) if noise else None)
-        self.seq = 0  # the next sample's sequence number
+        self.seq = 0  # the sequence number of the first sample not computed yet
+        self._ahead = self._compute(0)
 
     def next_batch(self, n: int, t_host_ns: int | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The next n samples as (RAW, TRUTH) record arrays; t_host_ns is a scalar or one per sample."""
+        if len(self._ahead[0]) < n:
+            more = self._compute(max(n - len(self._ahead[0]), round(self.rate_hz * AHEAD_S)))
+            self._ahead = tuple(np.concatenate([old, new]) for old, new in zip(self._ahead, more))
+        raw, truth = (part[:n].copy() for part in self._ahead)
+        self._ahead = tuple(part[n:] for part in self._ahead)
+        raw["t_host_ns"] = truth["t_host_ns"] = t_host_ns
+        return raw, truth
+
+    def _compute(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """The next n samples not computed yet, without host times (the noise does not depend on n)."""
         seq = np.arange(self.seq, self.seq + n, dtype=np.uint64)
         self.seq += n
         t = seq / self.rate_hz
@@ -36,7 +50,6 @@ class Simulator:
         for batch in (raw, truth):
             batch["seq"] = seq
             batch["t_sensor_ns"] = np.rint(seq * 1e9 / self.rate_hz)
-            batch["t_host_ns"] = t_host_ns
         raw["flags"] = flags
         raw["counts"] = counts
         truth["q"] = truth_motion.q
