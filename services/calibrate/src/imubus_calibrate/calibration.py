@@ -1,6 +1,7 @@
 """Calibration files: versioned TOML holding what a calibration measured, with a content id."""
 
 import dataclasses
+import functools
 import json
 import math
 import numbers
@@ -66,7 +67,7 @@ class Calibration:
     def __post_init__(self):
         _check(self)
 
-    @property
+    @functools.cached_property  # frozen: computed once, not for every batch's status detail
     def id(self) -> str:
         """8 hex digits: CRC-32 of the canonical JSON of everything but id and created (never 0)."""
         canonical = json.dumps(_content(self), sort_keys=True, separators=(",", ":"))

@@ -84,6 +84,7 @@ class Pipeline:
         self.filter = filt
         self.name = filt.name
         self.runner = attitude.Runner(filt)
+        self._params = (None, {})  # (params, their dict): asdict per batch would cost more than fusing it
         self.key = keys.attitude(svc.device, filt.name)
         self.publisher = svc.session.declare_publisher(self.key, congestion_control=zenoh.CongestionControl.BLOCK)
         self.queue = BatchQueue(queue_batches)
@@ -173,9 +174,15 @@ class Pipeline:
             self.state = "disabled"
             self.svc.log.error("%s disabled: its reset raised %s: %s", self.name, type(e).__name__, e)
 
+    def _params_dict(self) -> dict:
+        params = self.filter.params  # frozen, but replaced when the stream turns out to lack a Z gyro
+        if self._params[0] is not params:
+            self._params = (params, dataclasses.asdict(params))
+        return self._params[1]
+
     def status(self) -> dict:
         """Parameters and counts for the status report."""
-        return {"key": self.key, "state": self.state, "params": dataclasses.asdict(self.filter.params),
+        return {"key": self.key, "state": self.state, "params": self._params_dict(),
                 "samples": self.samples, "batches": self.batches, "queued_batches": len(self.queue),
                 "dropped_batches": self.dropped_batches, "dropped_samples": self.dropped_samples,
                 "failures": self.failures, "failed_samples": self.failed_samples, "last_error": self.last_error,
