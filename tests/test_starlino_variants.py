@@ -192,14 +192,36 @@ def test_bias_is_learned_and_lowers_the_error():
     assert figures["starlino_plus"] < figures["starlino_bias"]
 
 
-def test_bias_estimate_is_clamped():
-    # A wrong accelerometer (a constant 45° lie the gyro contradicts) cannot wind the bias beyond its bound.
+def test_a_contradiction_faster_than_any_bias_is_not_learned():
+    # A wrong accelerometer (a constant 45° lie the gyro contradicts at 17 deg/s, beyond bias_max)
+    # is a transient: only the first moments, before the contradiction outgrows bias_max, count.
     n = 20_000
     t = np.arange(n) * 0.01
     acc = np.tile([0.0, G0 * math.sin(0.8), G0 * math.cos(0.8)], (n, 1))
-    gyro = np.tile([0.3, 0.0, 0.0], (n, 1))  # a real 17 deg/s turn the accelerometer never shows
-    res = attitude.run(filters.create("starlino_bias", ["bias_max_dps=2"]), t, gyro, acc)
-    assert np.abs(np.degrees(res.bias)).max() == pytest.approx(2.0)
+    fast = attitude.run(filters.create("starlino_bias", ["bias_max_dps=2"]), t, np.tile([0.3, 0.0, 0.0], (n, 1)), acc)
+    assert np.degrees(np.abs(fast.bias)).max() < 0.01  # counted up to bias_max, it was wound to the bound
+    slow_dps = 1.5
+    slow = attitude.run(filters.create("starlino_bias", ["bias_max_dps=2"]), t,
+                        np.tile([math.radians(slow_dps), 0.0, 0.0], (n, 1)), acc)
+    assert np.degrees(slow.bias[-1, 0]) == pytest.approx(slow_dps, abs=0.01)
+
+
+@pytest.mark.parametrize("name", ["starlino_bias", "starlino_plus"])
+def test_a_start_90_degrees_off_neither_winds_the_bias_up_nor_lingers(name):
+    # The first reading turned 90° about X, then the simulator's script; compared with a normal start.
+    t, gyro, acc, _ = simulate(200.0, 0.0, 60.0)
+    c, s = math.cos(math.pi / 2), math.sin(math.pi / 2)
+    a = acc[0]
+    wrong = [a[0], a[1] * c - a[2] * s, a[1] * s + a[2] * c]
+    normal = attitude.run(filters.create(name), t, gyro, acc)
+    off = attitude.run(filters.create(name), np.r_[t[0] - 0.005, t], np.vstack([[0, 0, 0], gyro]),
+                       np.vstack([wrong, acc]))
+    deviation = np.degrees(frames.angle_between(off.up[1:], normal.up))
+    converged_s = t[np.flatnonzero(deviation >= 2.0)[-1] + 1]
+    # Measured 4.0 s and 5.5 s, bias 0.20 and 0.25 deg/s apart; counting the transient up to
+    # bias_max wound it 0.9 and 1.2 deg/s apart, and starlino_plus took 11.5 s.
+    assert converged_s < 8.0
+    assert np.degrees(np.abs(off.bias[1:] - normal.bias)).max() < 0.4
 
 
 # -- the BROAD trials ---------------------------------------------------------------------------------
@@ -212,8 +234,8 @@ BOUNDS = {
     "starlino_dcm": (2.8, 14.5, 61.0, 10.5),  # measured 2.67 / 14.01 / 60.77 / 10.36 (w_gyro = 10 too)
     "starlino_tau": (0.7, 2.3, 9.0, 3.0),  # 0.59 / 1.99 / 8.02 / 2.62
     "starlino_adaptive": (0.8, 2.3, 6.5, 2.8),  # 0.67 / 2.04 / 5.83 / 2.48
-    "starlino_bias": (0.6, 2.3, 11.0, 2.9),  # 0.51 / 2.05 / 9.89 / 2.60
-    "starlino_plus": (0.86, 2.04, 0.94, 0.76),  # 0.48 / 1.25 / 0.74 / 0.52: within 2x of VQF
+    "starlino_bias": (0.6, 2.3, 11.0, 2.9),  # 0.52 / 1.98 / 8.07 / 2.57
+    "starlino_plus": (0.86, 2.04, 0.94, 0.76),  # 0.48 / 1.25 / 0.70 / 0.52: within 2x of VQF
 }
 
 

@@ -145,16 +145,14 @@ def _advance(c, s, gyro_ok, wx, wy, wz, acc_ok, ax, ay, az, dt):
     if c[C_BIAS] != 0.0 and gyro_ok:
         # The correction turned Rgyro onto Rest by the rotation vector Rest × Rgyro (small angle):
         # a persistent correction is a gyro bias, integrated with the time constant tau_bias. A
-        # correction faster than the largest bias believed in is a transient, counted only up to it.
+        # correction faster than the largest bias believed in is a transient, not counted.
         b, lim = S_BIAS, c[C_BIAS_MAX]
         kx, ky, kz = up[1] * gz - up[2] * gy, up[2] * gx - up[0] * gz, up[0] * gy - up[1] * gx
-        k = _norm3(kx, ky, kz)
-        if k > lim * dt:
-            kx, ky, kz = kx * (lim * dt / k), ky * (lim * dt / k), kz * (lim * dt / k)
-        s[b] = min(lim, max(-lim, s[b] - kx / c[C_TAU_BIAS]))
-        s[b + 1] = min(lim, max(-lim, s[b + 1] - ky / c[C_TAU_BIAS]))
-        if c[C_BIAS_Z] != 0.0:
-            s[b + 2] = min(lim, max(-lim, s[b + 2] - kz / c[C_TAU_BIAS]))
+        if _norm3(kx, ky, kz) <= lim * dt:
+            s[b] = min(lim, max(-lim, s[b] - kx / c[C_TAU_BIAS]))
+            s[b + 1] = min(lim, max(-lim, s[b + 1] - ky / c[C_TAU_BIAS]))
+            if c[C_BIAS_Z] != 0.0:
+                s[b + 2] = min(lim, max(-lim, s[b + 2] - kz / c[C_TAU_BIAS]))
     return flags
 
 

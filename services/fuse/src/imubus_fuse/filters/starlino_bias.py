@@ -7,8 +7,10 @@ subtracted from the rates before they turn Rest. With the accelerometer's time c
 tau_acc the loop is a second-order system with damping 0.5·sqrt(tau_bias/tau_acc): tau_bias of
 at least 4·tau_acc keeps it from overshooting, and the bias then settles in about tau_bias.
 Only directions perpendicular to gravity are observable; the bias along the current "up" is
-left alone, and only X and Y are learned unless bias_z is set. The estimate is clamped to bias_max_dps, and a correction faster than that
-bias (a start far off, a disturbance) only counts up to it. On top of starlino_tau.
+left alone, and only X and Y are learned unless bias_z is set. The estimate is clamped to
+bias_max_dps, and a correction faster than that bias (a start far off, a disturbance) is not
+counted: counted up to the bound, a start 90° off wound the bias 1.2 deg/s off, which took
+minutes to unlearn. On top of starlino_tau.
 """
 
 import math
@@ -59,11 +61,10 @@ class StarlinoBias(StarlinoTau):
         p = self.params
         turn = cross(rest, r_gyro)  # the correction, as a rotation vector in the gyro's convention
         lim = math.radians(p.bias_max_dps)
-        size = math.hypot(*turn)
-        if size > lim * dt:
+        if math.hypot(*turn) > lim * dt:
             # Faster than any bias believed in: a transient (a start far off, a disturbance),
-            # which would wind the integral up; only the part a bias could explain is counted.
-            turn = tuple(x * (lim * dt / size) for x in turn)
+            # which would wind the integral up, so it is not counted.
+            return
         b = [min(lim, max(-lim, self._gyro_bias[k] - turn[k] / p.tau_bias)) for k in range(3)]
         if not p.bias_z:
             b[2] = self._gyro_bias[2]
