@@ -1,4 +1,4 @@
-"""The stream's own flags configure a filter: a board without a Z gyro."""
+"""The stream configures a filter: a board without a Z gyro; a new calibration restarts it."""
 
 import numpy as np
 import pytest
@@ -39,3 +39,42 @@ def test_a_stream_with_z_gyro_keeps_the_setting(name):
     runner = attitude.Runner(filters.create(name))
     runner.run(t, gyro, acc, np.zeros(len(t), dtype=np.uint32))
     assert runner.filter.params.gyro_z_absent is False
+
+
+def _biased_start(n=800, change=300):
+    """A still, tilted sensor whose first `change` samples carry a 7 deg/s gyro error (an unmeasured zero)."""
+    t, gyro, acc = _stream(n)
+    gyro[:change, 0] += np.radians(7.0)
+    ids = np.where(np.arange(n) < change, 0, 0x1234).astype(np.uint32)
+    return t, gyro, acc, ids
+
+
+@pytest.mark.parametrize("name", filters.names())
+def test_a_new_calibration_restarts_the_filter_at_that_sample(name):
+    t, gyro, acc, ids = _biased_start()
+    runner = attitude.Runner(filters.create(name))
+    got = runner.run(t, gyro, acc, None, ids)
+    fresh = attitude.run(filters.create(name), t[300:], gyro[300:], acc[300:])
+    np.testing.assert_array_equal(got.up[300:], fresh.up)
+    assert runner.restarts == 1
+
+
+@pytest.mark.parametrize("cut", [1, 299, 300, 301, 799])
+def test_the_restart_does_not_depend_on_batching(cut):
+    t, gyro, acc, ids = _biased_start()
+    whole = attitude.Runner(filters.create("vqf")).run(t, gyro, acc, None, ids)
+    runner = attitude.Runner(filters.create("vqf"))
+    parts = [runner.run(t[s], gyro[s], acc[s], None, ids[s]) for s in (slice(0, cut), slice(cut, None))]
+    np.testing.assert_array_equal(whole.up, np.concatenate([p.up for p in parts]))
+    assert runner.restarts == 1
+
+
+def test_without_a_restart_the_old_zero_lingers():
+    # What the restart is for: VQF (a 3 s time constant) is still degrees off a second after the change.
+    t, gyro, acc, ids = _biased_start()
+    up = np.array([0.0, 3.0, 9.33]) / np.hypot(3.0, 9.33)
+    err = {}
+    for label, cal in (("kept", None), ("restarted", ids)):
+        res = attitude.Runner(filters.create("vqf")).run(t, gyro, acc, None, cal)
+        err[label] = np.degrees(np.arccos(np.clip(res.up[300:] @ up, -1, 1)))[200]
+    assert err["kept"] > 2.0 and err["restarted"] < 0.5, err

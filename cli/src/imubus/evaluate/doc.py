@@ -26,6 +26,8 @@ its oldest queued batch (counted as `dropped_<alg>_queue_full`, the next publish
 GAP) instead of holding up the others; one that raises is counted (`dropped_<alg>_failed`), logged,
 and restarted from reset with the next batch; after `--max-failures` failures (default 10) it is
 disabled for the rest of the run (state `disabled` in the status detail) and the others carry on.
+Every filter restarts at the first sample of a new `calibration_id` (a new gyro zero, measured
+while the device is still), so the error of the zero it replaced does not linger.
 Parameters: `--param NAME=VALUE` with one algorithm, `--param ALG.NAME=VALUE` with several.
 `imubus up --algorithm a,b,c` passes the list on; its progress line follows the first.
 Offline, `imubus-fuse --input CAL.csv --output ATT.csv` runs one algorithm per file: run it once

@@ -31,6 +31,8 @@ class Runner:
         self.filter = filter
         filter.reset()  # the first sample of a run initialises
         self._t_last = None
+        self._calibration = None  # calibration_id of the last sample
+        self.restarts = 0  # restarts on a new calibration
 
     def _without_z_gyro(self) -> None:
         """The stream has no Z gyro: a filter that can treat that rate as unknown is told so."""
@@ -39,12 +41,38 @@ class Runner:
             f.params = dataclasses.replace(f.params, gyro_z_absent=True)
             f.reset()
 
-    def run(self, t, gyro, acc, in_flags=None) -> Result:
+    def run(self, t, gyro, acc, in_flags=None, calibration_id=None) -> Result:
         """Fuse N samples: t (N,) in s (float) or ns (integer), gyro (N, 3) rad/s, acc (N, 3) m/s².
 
         in_flags (N,) are the samples' own flags: an ACC_SATURATED sample does not use its
-        accelerometer, a GYRO_SATURATED one does not use its gyro.
+        accelerometer, a GYRO_SATURATED one does not use its gyro. calibration_id (N,) names the
+        calibration each sample was converted with: where it changes (a new gyro zero, which
+        calibrate measures only while the device is still), the filter restarts from that
+        sample's accelerometer, dropping what the old zero's error had integrated.
         """
+        if calibration_id is None:
+            return self._segment(t, gyro, acc, in_flags)
+        ids = np.asarray(calibration_id)
+        starts = set((np.flatnonzero(ids[1:] != ids[:-1]) + 1).tolist())
+        if len(ids):
+            if self._calibration is not None and ids[0] != self._calibration:
+                starts.add(0)
+            self._calibration = ids[-1]
+        if not starts:
+            return self._segment(t, gyro, acc, in_flags)
+        in_flags = np.zeros(len(ids), dtype=np.uint32) if in_flags is None else in_flags
+        bounds = sorted(starts | {0, len(ids)})
+        parts = []
+        for a, b in zip(bounds[:-1], bounds[1:]):
+            if a in starts:
+                self.filter.reset()
+                self._t_last = None
+                self.restarts += 1
+            parts.append(self._segment(t[a:b], gyro[a:b], acc[a:b], in_flags[a:b]))
+        return Result(*(np.concatenate([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(Result)))
+
+    def _segment(self, t, gyro, acc, in_flags) -> Result:
+        """run() over samples of one calibration."""
         t = np.asarray(t)
         scale = 1e-9 if np.issubdtype(t.dtype, np.integer) else 1.0
         n = len(t)

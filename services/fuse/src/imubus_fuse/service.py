@@ -140,7 +140,8 @@ class Pipeline:
 
     def _process(self, batch) -> None:
         try:
-            result = self.runner.run(batch["t_sensor_ns"], batch["gyro"], batch["acc"], batch["flags"])
+            result = self.runner.run(batch["t_sensor_ns"], batch["gyro"], batch["acc"], batch["flags"],
+                                     batch["calibration_id"])
             records = attitude.records(result, batch)
         except Exception as e:  # the algorithm's own fault: it must not take the service down
             self._failed(batch, e)
@@ -186,6 +187,7 @@ class Pipeline:
                 "samples": self.samples, "batches": self.batches, "queued_batches": len(self.queue),
                 "dropped_batches": self.dropped_batches, "dropped_samples": self.dropped_samples,
                 "failures": self.failures, "failed_samples": self.failed_samples, "last_error": self.last_error,
+                "restarts_on_new_calibration": self.runner.restarts,
                 "rejected": dict(self.filter.rejected)}
 
 
