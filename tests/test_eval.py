@@ -16,6 +16,7 @@ from imubus_calibrate import offline
 from imubus_calibrate.profiles import profiles
 from imubus_calibrate.zero_rate import Stillness
 from imubus_contract import csvio, frames
+from imubus_contract.messages import GYRO_Z_ABSENT
 from imubus_fuse import attitude, filters
 
 BROAD_02 = SHARED_DATA / "broad" / "02_undisturbed_slow_rotation_B.csv"
@@ -168,3 +169,15 @@ def test_a_file_without_truth_is_refused(tmp_path, capsys):
     f.write_text("t,ax,ay,az,gx,gy,gz\n0,0,0,9.8,0,0,0\n0.01,0,0,9.8,0,0,0\n")
     code, _, err = _eval([f, "--out", tmp_path / "o"], capsys)
     assert code == 2 and "no ground truth" in err
+
+
+def test_a_raw_recording_keeps_the_samples_flags(sim_files):
+    # The simulated board has no Z gyro: its samples say so, and a filter that can use that is told.
+    rec = loaders.load(sim_files[0])
+    assert rec.flags is not None and np.all(rec.flags & GYRO_Z_ABSENT)
+    res, f = metrics.run(metrics.Spec("kalman", "kalman"), rec)
+    assert f.params.gyro_z_absent is True
+    explicit, _ = metrics.run(metrics.Spec("kalman", "kalman", ["gyro_z_absent=true"]), rec)
+    np.testing.assert_array_equal(res.up, explicit.up)
+    t, gyro, acc, flags, _ = metrics.wrong_start(rec)
+    assert len(flags) == rec.samples + 1 and flags[0] == GYRO_Z_ABSENT

@@ -2,7 +2,6 @@
 
 import csv
 import math
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -41,6 +40,7 @@ class Recording:
     bias_true: np.ndarray | None  # (n, 3) rad/s, or None where it is not known
     bias_source: str
     calibration: str = ""  # how a raw recording was calibrated
+    flags: np.ndarray | None = None  # (n,) the calibrated samples' flags (GYRO_Z_ABSENT, saturation), raw files only
 
     @property
     def samples(self) -> int:
@@ -115,32 +115,33 @@ def _load_raw(path: Path, name: str, zero_rate_s: float) -> Recording:
     if not set(TRUTH_COLUMNS) <= set(header(path)):
         raise RecordingError(f"{path}: a raw recording without ground truth (columns {','.join(TRUTH_COLUMNS)})")
     still = Stillness(window_s=zero_rate_s, timeout_s=math.inf) if zero_rate_s > 0 else None
-    with tempfile.TemporaryDirectory(prefix="imubus-eval-") as tmp:
-        cal_path = Path(tmp) / "cal.csv"
-        try:
-            summary = offline.calibrate_file(str(path), str(cal_path), profiles[RAW_PROFILE], still)
-        except offline.OfflineError as e:
-            raise RecordingError(f"{path}: {e}") from None
-        d = csvio.read_columns(cal_path, IMU_COLUMNS)
-    d.update(csvio.read_columns(path, TRUTH_COLUMNS))
-    gyro, acc, q = _vectors(d)
-    t = d["t"]
+    t, counts = offline.read_raw(str(path), profiles[RAW_PROFILE])
+    try:
+        cal, summary = offline.calibrate_counts(t, counts, profiles[RAW_PROFILE], still)
+    except offline.OfflineError as e:
+        raise RecordingError(f"{path}: {e}") from None
+    d = csvio.read_columns(path, TRUTH_COLUMNS)
+    q = _unit_quaternions(np.column_stack([d[c] for c in TRUTH_COLUMNS]))
+    gyro, acc = cal["gyro"].astype(float), cal["acc"].astype(float)
     how = (f"zero rate measured over the first {zero_rate_s:g} s" if still else
            "datasheet zero rate: the board's gyro offset is left in")
     return Recording(name, str(path), "sim raw", t, gyro, acc, q, derive_moving(t, q, acc), MOVING_RULE,
                      true_bias(t, gyro, q),
                      f"gyro minus the simulator's exact rate, mean over {BIAS_WINDOW_S:g} s windows ({how})",
-                     calibration=summary.split("; wrote")[0])
+                     calibration=summary, flags=cal["flags"].copy())
 
 
 def _vectors(d: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     gyro = np.column_stack([d["gx"], d["gy"], d["gz"]])
     acc = np.column_stack([d["ax"], d["ay"], d["az"]])
-    q = np.column_stack([d[c] for c in TRUTH_COLUMNS])
+    return gyro, acc, _unit_quaternions(np.column_stack([d[c] for c in TRUTH_COLUMNS]))
+
+
+def _unit_quaternions(q: np.ndarray) -> np.ndarray:
+    """The truth quaternions normalised; NaN rows where one is zero or NaN (missing truth)."""
     norm = np.linalg.norm(q, axis=1, keepdims=True)
     with np.errstate(invalid="ignore", divide="ignore"):
-        q = np.where(norm > 0.5, q / norm, np.nan)  # a zero or NaN quaternion is missing truth
-    return gyro, acc, q
+        return np.where(norm > 0.5, q / norm, np.nan)
 
 
 def interval_rates(t: np.ndarray, q: np.ndarray) -> np.ndarray:

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from imubus_contract import frames
-from imubus_contract.messages import HAS_BIAS
+from imubus_contract.messages import GYRO_Z_ABSENT, HAS_BIAS
 from imubus_fuse import attitude, filters
 
 from .loaders import Recording
@@ -65,19 +65,19 @@ def summary(err: np.ndarray, rows: np.ndarray) -> dict:
             "max_deg": float(e.max()), "n": int(e.size)}
 
 
-def run(spec: Spec, rec: Recording, t=None, gyro=None, acc=None) -> tuple[attitude.Result, filters.Filter]:
+def run(spec: Spec, rec: Recording, t=None, gyro=None, acc=None, flags=None) -> tuple[attitude.Result, filters.Filter]:
     """A fresh filter of spec over the recording (or the given samples) through the batch path."""
     f = spec.make()
-    t = rec.t if t is None else t
-    res = attitude.Runner(f).run(np.round(t * 1e9).astype(np.int64), rec.gyro if gyro is None else gyro,
-                                 rec.acc if acc is None else acc)
+    if t is None:
+        t, gyro, acc, flags = rec.t, rec.gyro, rec.acc, rec.flags
+    res = attitude.Runner(f).run(np.round(t * 1e9).astype(np.int64), gyro, acc, flags)
     return res, f
 
 
-def wrong_start(rec: Recording) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def wrong_start(rec: Recording) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
     """The recording with one synthetic sample first: the first usable reading turned START_OFFSET_DEG, at rest.
 
-    Returns (t, gyro, acc, a0) with a0 the unit direction of the reading that was turned.
+    Returns (t, gyro, acc, flags, a0) with a0 the unit direction of the reading that was turned.
     """
     norms = np.linalg.norm(rec.acc, axis=1)
     first = int(np.argmax(np.isfinite(norms) & (norms > 0)))
@@ -89,8 +89,9 @@ def wrong_start(rec: Recording) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
     turn = np.radians(START_OFFSET_DEG)
     turned = a * np.cos(turn) + np.cross(axis, a) * np.sin(turn)  # Rodrigues, axis ⟂ a
     dt = float(np.median(np.diff(rec.t))) if rec.samples > 1 else 0.01
+    flags = None if rec.flags is None else np.r_[rec.flags[first] & GYRO_Z_ABSENT, rec.flags]  # the board's, only
     return (np.concatenate([[rec.t[0] - dt], rec.t]), np.vstack([np.zeros(3), rec.gyro]),
-            np.vstack([turned, rec.acc]), a0)
+            np.vstack([turned, rec.acc]), flags, a0)
 
 
 def convergence_s(t: np.ndarray, deviation_deg: np.ndarray, threshold: float = CONVERGED_DEG) -> float | None:
@@ -115,14 +116,15 @@ def bias_error_dps(res: attitude.Result, rec: Recording) -> float | None:
 
 def evaluate(spec: Spec, rec: Recording) -> tuple[dict, np.ndarray]:
     """Every score of spec on rec, and its inclination error over time (deg, NaN without truth)."""
-    run(spec, rec, rec.t[:WARMUP_SAMPLES], rec.gyro[:WARMUP_SAMPLES], rec.acc[:WARMUP_SAMPLES])
+    run(spec, rec, rec.t[:WARMUP_SAMPLES], rec.gyro[:WARMUP_SAMPLES], rec.acc[:WARMUP_SAMPLES],
+        None if rec.flags is None else rec.flags[:WARMUP_SAMPLES])
     start = time.perf_counter()
     res, f = run(spec, rec)
     elapsed = time.perf_counter() - start
     err = inclination_error_deg(res.up, rec.q_true)
     truth = rec.has_truth
-    t_w, gyro_w, acc_w, a0 = wrong_start(rec)
-    res_w, _ = run(spec, rec, t_w, gyro_w, acc_w)
+    t_w, gyro_w, acc_w, flags_w, a0 = wrong_start(rec)
+    res_w, _ = run(spec, rec, t_w, gyro_w, acc_w, flags_w)
     offset = float(np.degrees(frames.angle_between(res_w.up[0], a0)))
     deviation = np.degrees(frames.angle_between(res_w.up[1:], res.up))
     scores = {

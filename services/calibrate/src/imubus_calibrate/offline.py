@@ -58,18 +58,14 @@ def measure_zero_rate(t: np.ndarray, counts: np.ndarray, conversion: Conversion,
     return base.merged(measured) if base else measured
 
 
-def calibrate_file(src: str, dst: str, profile: Profile, still: Stillness | None = None,
-                   calibration: Calibration | None = None) -> str:
-    """Calibrate the raw CSV `src` into `dst` with the profile and an optional calibration;
-    measures the zero rate first if `still` is given.
-
-    Returns a one-line summary; raises CsvError or OfflineError with a clear message.
-    """
+def calibrate_counts(t: np.ndarray, counts: np.ndarray, profile: Profile, still: Stillness | None = None,
+                     calibration: Calibration | None = None) -> tuple[np.ndarray, str]:
+    """CALIBRATED records (flags included) for raw counts at times t (s), and a one-line summary;
+    measures the zero rate first if `still` is given. Raises OfflineError with a clear message."""
     try:
         conversion = Conversion(profile, calibration)
     except ValueError as e:
         raise OfflineError(str(e)) from None
-    t, counts = read_raw(src, profile)
     if still is not None:
         conversion = Conversion(profile, measure_zero_rate(t, counts, conversion, still))
         source = f"measured over the first {still.window_s:g} s"
@@ -83,7 +79,27 @@ def calibrate_file(src: str, dst: str, profile: Profile, still: Stillness | None
     raw["counts"] = counts
     cal = conversion.calibrate_batch(raw)
     if not finite_rows(cal).all():
-        raise OfflineError(f"profile {profile.name} gives non-finite values for {src}")
+        raise OfflineError(f"profile {profile.name} gives non-finite values")
+    saturated = int(np.count_nonzero(cal["flags"] & (messages.ACC_SATURATED | messages.GYRO_SATURATED)))
+    used = conversion.profile
+    digits = 4 if used.raw_gyro_unit == "V" else 1
+    zero = ", ".join(f"{role} {v:.{digits}f} {used.raw_gyro_unit}" for role, v in zip(used.gyro_labels, used.gyro_zero))
+    with_cal = f" and calibration {calibration.id}" if calibration is not None else ""
+    return cal, (f"calibrated {len(t)} samples over {t[-1] - t[0]:.3f} s with profile {profile.name}{with_cal}; "
+                 f"gyro zero rate {zero} ({source}); {saturated} saturated")
+
+
+def calibrate_file(src: str, dst: str, profile: Profile, still: Stillness | None = None,
+                   calibration: Calibration | None = None) -> str:
+    """Calibrate the raw CSV `src` into `dst` (calibrate_counts); returns a one-line summary.
+
+    Raises CsvError or OfflineError with a clear message.
+    """
+    t, counts = read_raw(src, profile)
+    try:
+        cal, summary = calibrate_counts(t, counts, profile, still, calibration)
+    except OfflineError as e:
+        raise OfflineError(f"{src}: {e}") from None
     columns = {"t": t}
     columns.update(zip(("ax", "ay", "az"), cal["acc"].T))
     columns.update(zip(("gx", "gy", "gz"), cal["gyro"].T))
@@ -91,10 +107,4 @@ def calibrate_file(src: str, dst: str, profile: Profile, still: Stillness | None
         write_columns(dst, columns, fmt="%.10g")
     except OSError as e:
         raise OfflineError(f"{dst}: cannot write: {e.strerror or e}") from None
-    saturated = int(np.count_nonzero(cal["flags"] & (messages.ACC_SATURATED | messages.GYRO_SATURATED)))
-    used = conversion.profile
-    digits = 4 if used.raw_gyro_unit == "V" else 1
-    zero = ", ".join(f"{role} {v:.{digits}f} {used.raw_gyro_unit}" for role, v in zip(used.gyro_labels, used.gyro_zero))
-    with_cal = f" and calibration {calibration.id}" if calibration is not None else ""
-    return (f"calibrated {len(t)} samples over {t[-1] - t[0]:.3f} s with profile {profile.name}{with_cal}; "
-            f"gyro zero rate {zero} ({source}); {saturated} saturated; wrote {dst}")
+    return f"{summary}; wrote {dst}"
