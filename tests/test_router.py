@@ -97,8 +97,10 @@ def test_services_as_clients_of_a_router(router):
             else:
                 got[kind].setdefault(str(sample.key_expr).rsplit("/", 1)[1], []).append(batch)
 
-    alive = set()
-    subs = [session.declare_subscriber(keys.attitude(DEVICE, "*"), on_data),
+    alive, fuse_status = set(), []
+    subs = [session.declare_subscriber(keys.status(DEVICE, "fuse"),
+                                       lambda s: fuse_status.append(json.loads(s.payload.to_string()))),
+            session.declare_subscriber(keys.attitude(DEVICE, "*"), on_data),
             session.declare_subscriber(keys.truth(DEVICE), on_data),
             session.liveliness().declare_subscriber(keys.alive(DEVICE, "*"), lambda s: alive.add(str(s.key_expr)))]
     consumers = [start_service("imubus_calibrate", client),
@@ -115,6 +117,11 @@ def test_services_as_clients_of_a_router(router):
         wait_until(lambda: all(sum(map(len, got[Kind.ATTITUDE].get(a, []))) >= published - 1
                                for a in ALGORITHMS.split(",")),
                    timeout=15, what="every published sample fused by both algorithms")
+        # Calibrate measured the zero rate once: a new calibration_id, on which every filter restarted.
+        algos = wait_until(lambda: fuse_status and fuse_status[-1]["detail"]["algorithms"], what="a fuse status")
+        wait_until(lambda: all(a["restarts_on_new_calibration"] == 1
+                               for a in fuse_status[-1]["detail"]["algorithms"].values()),
+                   timeout=5, what=f"one restart per algorithm on the new calibration, not {algos}")
     finally:
         results = [stop_service(p) for p in consumers]
         for s in subs:

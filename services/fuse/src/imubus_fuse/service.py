@@ -84,6 +84,7 @@ class Pipeline:
         self.filter = filt
         self.name = filt.name
         self.runner = attitude.Runner(filt)
+        self.restarts = 0  # on a new calibration, by runners replaced after a failure
         self._params = (None, {})  # (params, their dict): asdict per batch would cost more than fusing it
         self.key = keys.attitude(svc.device, filt.name)
         self.publisher = svc.session.declare_publisher(self.key, congestion_control=zenoh.CongestionControl.BLOCK)
@@ -169,6 +170,7 @@ class Pipeline:
                                self.name, self.failures)
             return
         try:
+            self.restarts += self.runner.restarts
             self.runner = attitude.Runner(self.filter)  # resets the filter: it starts again from the next sample
             self._gap = True
         except Exception as e:
@@ -187,7 +189,7 @@ class Pipeline:
                 "samples": self.samples, "batches": self.batches, "queued_batches": len(self.queue),
                 "dropped_batches": self.dropped_batches, "dropped_samples": self.dropped_samples,
                 "failures": self.failures, "failed_samples": self.failed_samples, "last_error": self.last_error,
-                "restarts_on_new_calibration": self.runner.restarts,
+                "restarts_on_new_calibration": self.restarts + self.runner.restarts,
                 "rejected": dict(self.filter.rejected)}
 
 
