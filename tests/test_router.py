@@ -7,6 +7,7 @@ IMUBUS_ZENOHD) the same run goes through the real router too.
 import json
 import os
 import shutil
+import socket
 import subprocess
 import sys
 import threading
@@ -48,7 +49,7 @@ def _zenohd() -> str | None:
 
 
 @pytest.fixture(params=["in-process", "zenohd"])
-def router(request):
+def router(request, tmp_path):
     """The endpoint of a running router on a free loopback port."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     if request.param == "in-process":
@@ -59,12 +60,12 @@ def router(request):
     binary = _zenohd()
     if binary is None:
         pytest.skip("no zenohd on the PATH (cargo install zenohd --version <zenoh's>) or in IMUBUS_ZENOHD")
-    proc = subprocess.Popen([binary, "--listen", endpoint, "--no-multicast-scouting"],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    log = tmp_path / "zenohd.log"  # a file, not a pipe nobody reads, which could fill and stall it
+    with log.open("w") as out:
+        proc = subprocess.Popen([binary, "--listen", endpoint, "--no-multicast-scouting"],
+                                stdout=out, stderr=subprocess.STDOUT)
     try:
-        probe = zenoh.open(_client_config(endpoint)) if _listening(endpoint, proc) else None
-        assert probe is not None, f"zenohd did not listen on {endpoint}: {proc.communicate(timeout=5)[0][-2000:]}"
-        probe.close()
+        assert _listening(endpoint, proc), f"zenohd did not listen on {endpoint}: {log.read_text()[-2000:]}"
         yield endpoint
     finally:
         proc.terminate()
@@ -72,7 +73,7 @@ def router(request):
 
 
 def _listening(endpoint: str, proc: subprocess.Popen) -> bool:
-    import socket
+    """Wait until something accepts TCP connections on endpoint; False if proc exits first."""
     host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
 
     def up():
