@@ -41,10 +41,10 @@ def wait_until(predicate, timeout: float = 10.0, interval: float = 0.02, what: s
     pytest.fail(f"timed out after {timeout} s waiting for {what}")
 
 
-def peer_config(listen: list[str], connect: list[str]) -> zenoh.Config:
-    """A peer config on explicit endpoints with multicast scouting off."""
+def peer_config(listen: list[str], connect: list[str], mode: str = "peer") -> zenoh.Config:
+    """A config of the given mode (peer, client, router) on explicit endpoints with multicast scouting off."""
     c = zenoh.Config()
-    c.insert_json5("mode", '"peer"')
+    c.insert_json5("mode", json.dumps(mode))
     c.insert_json5("listen/endpoints", json.dumps(listen))
     c.insert_json5("connect/endpoints", json.dumps(connect))
     c.insert_json5("scouting/multicast/enabled", "false")

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from conftest import free_port, start_service, stop_service, wait_until
+from conftest import free_port, peer_config, start_service, stop_service, wait_until
 from imubus_contract import codec, keys
 from imubus_contract.frames import angle_between
 from imubus_contract.messages import Kind
@@ -28,22 +28,6 @@ REST_S = 1.5  # the simulator's script starts at rest for longer than this
 REST_ERROR_DEG = 1.0  # fused up vs truth while resting, once calibrate has measured the zero rate
 
 
-def _router_config(endpoint: str) -> zenoh.Config:
-    c = zenoh.Config()
-    c.insert_json5("mode", '"router"')
-    c.insert_json5("listen/endpoints", json.dumps([endpoint]))
-    c.insert_json5("scouting/multicast/enabled", "false")
-    return c
-
-
-def _client_config(endpoint: str) -> zenoh.Config:
-    c = zenoh.Config()
-    c.insert_json5("mode", '"client"')
-    c.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    c.insert_json5("scouting/multicast/enabled", "false")
-    return c
-
-
 def _zenohd() -> str | None:
     return os.environ.get("IMUBUS_ZENOHD") or shutil.which("zenohd")
 
@@ -53,7 +37,7 @@ def router(request, tmp_path):
     """The endpoint of a running router on a free loopback port."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     if request.param == "in-process":
-        session = zenoh.open(_router_config(endpoint))
+        session = zenoh.open(peer_config([endpoint], [], "router"))
         yield endpoint
         session.close()
         return
@@ -87,7 +71,7 @@ def _listening(endpoint: str, proc: subprocess.Popen) -> bool:
 
 def test_services_as_clients_of_a_router(router):
     client = ["--device", DEVICE, "--zenoh-mode", "client", "--zenoh-connect", router, "--status-period", "0.2"]
-    session = zenoh.open(_client_config(router))  # a monitor on another machine, through the router
+    session = zenoh.open(peer_config([], [router], "client"))  # a monitor on another machine, through the router
     got, lock = {Kind.ATTITUDE: {}, Kind.TRUTH: []}, threading.Lock()
 
     def on_data(sample):
