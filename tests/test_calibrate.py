@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from imubus_calibrate import convert
-from imubus_calibrate.__main__ import main
+from imubus_calibrate.cli import main
 from imubus_calibrate.convert import Conversion
 from imubus_calibrate.profiles import load_profile
 from imubus_calibrate.zero_rate import Stillness, ZeroRateMeter, assess, window_end

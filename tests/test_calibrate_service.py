@@ -12,7 +12,7 @@ import pytest
 import zenoh
 
 from conftest import free_port, wait_until
-from imubus_calibrate.__main__ import main
+from imubus_calibrate.cli import main
 from imubus_calibrate.calibration import Calibration
 from imubus_contract import codec, keys, messages
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from conftest import SHARED_DATA
-from imubus.__main__ import main
+from imubus.cli import main
 from imubus.evaluate import loaders, metrics
 from imubus_acquire.board import BoardParams
 from imubus_acquire.record import record_csv

@@ -65,7 +65,7 @@ class Sleeping(Filter):
 
 def serve_with_test_filters(argv):
     """Entry point of the service process: the test filters exist only there, not in the test's registry."""
-    from imubus_fuse.__main__ import main
+    from imubus_fuse.cli import main
 
     filters.register(Failing)
     filters.register(Sleeping)

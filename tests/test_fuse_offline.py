@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from imubus_contract import csvio
-from imubus_fuse.__main__ import main
+from imubus_fuse.cli import main
 
 G = 9.81
 UP = np.array([0.2, -0.4, 0.9]) / np.linalg.norm([0.2, -0.4, 0.9])
@@ -93,7 +93,8 @@ def test_bad_files(tmp_path, capsys, content, needles):
 ])
 def test_bad_options(tmp_path, capsys, extra, needles):
     src = _static_csv(tmp_path)
-    _one_line_error(*_cli(["--input", src, "--output", str(tmp_path / "att.csv"), *extra], capsys)[::2], *needles)
+    _one_line_error(*_cli(["--algorithm", "starlino", "--input", src, "--output", str(tmp_path / "att.csv"), *extra],
+                          capsys)[::2], *needles)
 
 
 def test_missing_file_and_unwritable_output(tmp_path, capsys):

@@ -49,7 +49,8 @@ def test_pipeline_follows_the_truth_and_stops_cleanly(tmp_path):
     session = zenoh.open(peer_config(["tcp/127.0.0.1:0"], [f"tcp/127.0.0.1:{port}"]))
     got, subs = _collect(session)
     proc = subprocess.run(
-        [sys.executable, "-m", "imubus", "up", "--source", "sim", "--device", DEVICE, "--zenoh-port", str(port),
+        [sys.executable, "-m", "imubus", "up", "--source", "sim", "--algorithm", "starlino", "--device", DEVICE,
+         "--zenoh-port", str(port),
          "--duration", str(RUN_S), "--rrd", str(rrd), "--viz", "save", "--print-period", "0"],
         capture_output=True, text=True, timeout=RUN_S + 60)
     for s in subs:

@@ -10,6 +10,7 @@ import zenoh
 from conftest import free_port, peer_config, stop_service
 from imubus_contract import codec, keys
 from imubus_contract.messages import Kind
+from imubus_fuse.cli import DEFAULT_ALGORITHM
 
 DEVICE = "serial-e2e"
 RUN_S = 8.0
@@ -28,7 +29,7 @@ def test_up_runs_the_pipeline_on_a_serial_device(tmp_path):
         with lock:
             attitude.append(batch)
 
-    sub = session.declare_subscriber(keys.attitude(DEVICE, "starlino"), on_attitude)
+    sub = session.declare_subscriber(keys.attitude(DEVICE, DEFAULT_ALGORITHM), on_attitude)
     try:
         assert vdev.stdout.readline().strip() == f"port: {link}"
         proc = subprocess.run(

@@ -5,6 +5,10 @@ service is a peer that connects to it, and gossip over those links lets the serv
 other directly. Services run in their own process groups so that Ctrl-C reaches only the
 supervisor, which then stops them in pipeline order (sources first, viz last, so the viewer and
 the .rrd file receive everything that was produced).
+
+The options `up` passes on to a service are that service's own (the same argparse actions, so
+the same defaults, checks and help), and every child's command line is checked by the child's
+own parser and configure() before anything starts.
 """
 
 import argparse
@@ -19,15 +23,35 @@ import time
 
 import numpy as np
 import zenoh
-
-from imubus_contract import codec, keys, session
+from imubus_acquire import service as acquire_cli
+from imubus_calibrate import cli as calibrate_cli
+from imubus_contract import codec, keys, session, stopping
 from imubus_contract.frames import roll_pitch_from_up
 from imubus_contract.messages import Kind
+from imubus_contract.service import (HelpFormatter, UsageError, add_device_argument, port_number, positive_float,
+                                     raising_errors)
+from imubus_fuse import cli as fuse_cli
+from imubus_viz import service as viz_cli
 
 SERVICES = ("acquire", "calibrate", "fuse", "viz")
+CLIS = {"acquire": acquire_cli, "calibrate": calibrate_cli, "fuse": fuse_cli, "viz": viz_cli}
+# The options of each service's own parser that `up` offers, by dest.
+PASSED_ON = {
+    "acquire": ("source", "rate", "batch", "port", "baud", "format", "columns", "nominal_rate"),
+    "calibrate": ("profile", "profile_option", "calibration", "calibration_dir", "skip_zero_rate"),
+    "fuse": ("algorithm", "param"),
+    "viz": ("web_port", "grpc_port"),
+}
 DEFAULT_ZENOH_PORT = 7447
 START_TIMEOUT_S = 30.0  # a cold Python start of four processes on a small board takes a while
 STOP_TIMEOUT_S = 10.0
+
+
+def _borrow(group, parser: argparse.ArgumentParser, dests) -> None:
+    """Offer the parser's options named by dests in group: the same actions, so one declaration."""
+    actions = {a.dest: a for a in parser._actions}
+    for dest in dests:
+        group._add_action(actions[dest])  # what ArgumentParser(parents=...) does, for chosen options
 
 
 def add_parser(commands) -> None:
@@ -36,88 +60,67 @@ def add_parser(commands) -> None:
         "up", help="run the whole pipeline (acquire, calibrate, fuse, viz) on this machine",
         description="Start acquire, calibrate, fuse and viz as separate processes talking over Zenoh "
                     "(peers on loopback, multicast off) and stop them all cleanly on Ctrl-C or after "
-                    "--duration.", formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--source", choices=["sim", "serial"], default="sim",
-                   help="where samples come from: sim, the simulated Acc_Gyro board; serial, a device on --port")
-    p.add_argument("--rate", type=float, default=200.0, help="simulator sample rate, Hz")
-    serial = p.add_argument_group("serial source")
-    serial.add_argument("--port", metavar="PORT",
-                        help="with --source serial: the serial device or pyserial URL, e.g. /dev/ttyUSB0 "
-                             "(waited for if absent, reopened after an unplug)")
-    serial.add_argument("--baud", type=int, default=115200, help="baud rate")
-    serial.add_argument("--format", default="auto", choices=["auto", "acc_gyro", "csv", "frame", "mavlink"],
-                        help="wire format; auto recognises it from the first bytes (see imubus-acquire --help)")
-    serial.add_argument("--columns", metavar="MAP",
-                        help="csv column map, e.g. ax,ay,az,gx,gy,t_us (see imubus-acquire --help)")
-    p.add_argument("--device", default="imu0", help="device name, the <device> in imu/<device>/...")
-    p.add_argument("--profile", default="acc_gyro",
-                   help="board profile calibrate converts the counts with (see imubus-calibrate --help)")
-    p.add_argument("--algorithm", default="starlino", metavar="NAME[,NAME...]",
-                   help="fusion algorithm(s) of the fuse service: one name, a comma-separated list run side "
-                        "by side (one attitude key each), or 'all'; the progress line shows the first")
-    p.add_argument("--viz", choices=["auto", "spawn", "web", "save", "none"], default="auto",
-                   help="viewer: auto = a local viewer where there is a display, else the web viewer; "
-                        "save = only the --rrd file; none = no viz service")
-    p.add_argument("--rrd", metavar="PATH", help="also save everything viz receives to this .rrd file")
-    p.add_argument("--web-port", type=int, default=9090, help="web viewer HTTP port")
-    p.add_argument("--grpc-port", type=int, default=9876, help="rerun gRPC port the web viewer reads from")
-    p.add_argument("--zenoh-port", type=int, default=DEFAULT_ZENOH_PORT, metavar="PORT",
+                    "--duration. The options of each group are the service's own: see its --help.",
+        formatter_class=HelpFormatter)
+    add_device_argument(p)
+    p.add_argument("--duration", type=positive_float, metavar="SECONDS",
+                   help="stop after this many seconds (default: run until Ctrl-C or SIGTERM)")
+    p.add_argument("--zenoh-port", type=port_number, default=DEFAULT_ZENOH_PORT, metavar="PORT",
                    help="loopback TCP port of the Zenoh rendezvous")
-    p.add_argument("--duration", type=float, metavar="SECONDS", help="stop after this many seconds")
     p.add_argument("--print-period", type=float, default=2.0, metavar="SECONDS",
                    help="how often to print the latest attitude (0: never)")
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"],
                    help="log level of every service")
+    p.add_argument("--viz", choices=[*viz_cli.MODES, "none"], default="auto",
+                   help="the viewer, viz's --mode: auto = a local viewer where there is a display, else the "
+                        "web viewer; save = only the --rrd file; none = no viz service")
+    p.add_argument("--rrd", metavar="PATH", help="also save everything viz receives to this .rrd file")
+    for name in SERVICES:
+        group = p.add_argument_group(name, f"passed on to imubus-{name} (see imubus-{name} --help)")
+        _borrow(group, CLIS[name].build_parser(), PASSED_ON[name])
     p.set_defaults(run=run)
 
 
-def viz_mode(requested: str) -> str:
-    """The viz --mode for the requested viewer: spawn needs a display, else the web viewer."""
-    if requested == "auto":
-        return "spawn" if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY") else "web"
-    return requested
+def _to_argv(action: argparse.Action, value) -> list[str]:
+    """The command-line words that give `value` to `action`."""
+    flag = max(action.option_strings, key=len)
+    if action.nargs == 0:  # store_true and the like
+        return [flag]
+    items = value if isinstance(action, argparse._AppendAction) else [value]
+    return [word for item in items for word in (flag, str(item))]
 
 
-def plan(args: argparse.Namespace) -> list[tuple[str, list[str]]]:
-    """The (service, argv) of every process to start, in pipeline order."""
+def plan(args: argparse.Namespace, parser_of=lambda name: CLIS[name].build_parser()) -> list[tuple[str, list[str]]]:
+    """The (service, argv after `python -m imubus_<service>`) of every process to start, in pipeline order."""
     common = ["--device", args.device, "--log-level", args.log_level] + session.zenoh_argv(
         mode="peer", connect=[f"tcp/127.0.0.1:{args.zenoh_port}"], listen=["tcp/127.0.0.1:0"])
-    py = [sys.executable, "-m"]
-    if args.source == "serial":
-        source = ["--source", "serial", "--port", args.port, "--baud", str(args.baud), "--format", args.format]
-        if args.columns:
-            source += ["--columns", args.columns]
-    else:
-        source = ["--source", args.source, "--rate", f"{args.rate:g}"]
-    procs = [
-        ("acquire", py + ["imubus_acquire"] + source + common),
-        ("calibrate", py + ["imubus_calibrate", "--profile", args.profile] + common),
-        ("fuse", py + ["imubus_fuse", "--algorithm", args.algorithm] + common),
-    ]
-    if args.viz != "none":
-        viz = py + ["imubus_viz", "--mode", viz_mode(args.viz), "--web-port", str(args.web_port),
-                    "--grpc-port", str(args.grpc_port)]
-        if args.rrd:
-            viz += ["--rrd", os.path.abspath(args.rrd)]
-        procs.append(("viz", viz + common))
+    procs = []
+    for name in SERVICES:
+        if name == "viz" and args.viz == "none":
+            continue
+        actions = {a.dest: a for a in parser_of(name)._actions}
+        argv = [word for dest in PASSED_ON[name] if getattr(args, dest) != actions[dest].default
+                for word in _to_argv(actions[dest], getattr(args, dest))]
+        if name == "viz":
+            argv += ["--mode", args.viz] + (["--rrd", os.path.abspath(args.rrd)] if args.rrd else [])
+        procs.append((name, argv + common))
     return procs
 
 
-def first_algorithm(text: str) -> str:
-    """The algorithm the progress line follows: the first of the list ('all': the first registered)."""
-    from imubus_fuse import filters  # the registry; only its names are needed here
-
-    names = filters.names() if text.strip() == "all" else [n.strip() for n in text.split(",") if n.strip()]
-    unknown = [n for n in names if n not in filters.names()]
-    if not names or unknown:
-        raise ValueError(f"--algorithm {text!r}: unknown {', '.join(unknown) or 'empty list'}; "
-                         f"available: {', '.join(filters.names())}, or all")
-    return names[0]
+def check(procs) -> None:
+    """Each child's command line through that service's own parser and configure(); UsageError naming it."""
+    for name, argv in procs:
+        try:
+            args = raising_errors(CLIS[name].build_parser()).parse_args(argv)
+            CLIS[name].configure(args)
+        except (UsageError, ValueError) as e:
+            raise UsageError(f"{name}: {e}") from None
 
 
 def _die_with_parent() -> None:
-    """In the child: get SIGTERM if the supervisor dies, and leave the terminal's process group."""
+    """In the child: its own process group, SIGTERM if the supervisor dies, stop signals held for hold()."""
     os.setsid()
+    stopping.block_in_child()
     try:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     except OSError:
@@ -228,7 +231,10 @@ def _start(procs, monitor: Monitor, stop: threading.Event, children: list) -> No
     for name, argv in reversed(procs):
         if name == "acquire":
             _await(lambda: consumers <= monitor.alive, START_TIMEOUT_S, stop, children)
-        children.insert(0, (name, subprocess.Popen(argv, preexec_fn=_die_with_parent)))
+        if stop.is_set():
+            return
+        command = [sys.executable, "-m", f"imubus_{name}"] + argv
+        children.insert(0, (name, subprocess.Popen(command, preexec_fn=_die_with_parent)))
 
 
 def _supervise(args, names: list[str], monitor: Monitor, stop: threading.Event, children, started: float) -> str | None:
@@ -263,23 +269,20 @@ def _supervise(args, names: list[str], monitor: Monitor, stop: threading.Event, 
 
 def run(args: argparse.Namespace) -> int:
     """Start the pipeline, report where to look, stop it cleanly; 0 when every service stopped cleanly."""
-    if args.viz == "save" and not args.rrd:
-        print("imubus up: --viz save needs --rrd PATH", file=sys.stderr)
-        return 2
-    if args.source == "serial" and not args.port:
-        print("imubus up: --source serial needs --port PORT (e.g. /dev/ttyUSB0)", file=sys.stderr)
-        return 2
-    try:
-        shown = first_algorithm(args.algorithm)
-    except ValueError as e:
-        print(f"imubus up: {e}", file=sys.stderr)
-        return 2
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    for sig in stopping.SIGNALS:
         signal.signal(sig, lambda *_: stop.set())
+    if stopping.requested():
+        stop.set()
+    procs = plan(args)
+    try:
+        check(procs)
+    except UsageError as e:
+        print(f"imubus up: error: {e}", file=sys.stderr)
+        return 2
+    shown = fuse_cli.algorithm_names(args.algorithm)[0]
     rendezvous = _open_rendezvous(args.zenoh_port)
     monitor = Monitor(rendezvous, args.device, shown)
-    procs = plan(args)
     children: list[tuple[str, subprocess.Popen]] = []
     started = time.monotonic()
     failed = None

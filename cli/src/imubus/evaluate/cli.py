@@ -5,6 +5,9 @@ import shlex
 import sys
 from pathlib import Path
 
+from imubus_contract import stopping
+from imubus_contract.service import HelpFormatter
+
 ALL = "all"
 
 
@@ -19,7 +22,7 @@ def add_parser(commands) -> None:
                     "or raw simulator recordings (imubus-acquire --source sim --record-csv FILE), calibrated "
                     "here with the calibrate package. Writes results.md, results.json and PNG plots to --out "
                     "and prints the summary table.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=HelpFormatter)
     p.add_argument("recordings", nargs="+", metavar="RECORDING", help="CSV files to evaluate on")
     p.add_argument("--algorithm", default=ALL, metavar="NAME[,NAME...]",
                    help=f"algorithms to evaluate, comma-separated, or '{ALL}' for every registered one "
@@ -96,6 +99,7 @@ def _unique_names(paths: list[str]) -> list[str]:
 
 def run(args: argparse.Namespace) -> int:
     """Evaluate, write the outputs, print the summary; 0 on success, 2 on bad input."""
+    stopping.release()  # offline: Ctrl-C interrupts
     from . import loaders, metrics, plots, report, tune
 
     def fail(message: str) -> int:

@@ -3,8 +3,10 @@
 import argparse
 import json
 import logging
+import math
 import os
 import signal
+import sys
 import threading
 import time
 from collections import Counter, deque
@@ -12,21 +14,82 @@ from collections import Counter, deque
 import numpy as np
 import zenoh
 
-from . import keys, session
+from . import keys, session, stopping
 
 DEFAULT_DEVICE = "imu0"
 _LOG_EVERY_S = 5.0  # repeated errors of one reason are logged at most this often
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Each option's default appended once: not when it is unset (None) or the help already says it."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if action.default in (None, False, [], argparse.SUPPRESS) or "default" in text:
+            return text
+        return super()._get_help_string(action)
+
+
+class UsageError(ValueError):
+    """A command line that cannot run: one line, exit code 2."""
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """Errors in one line on stderr (no usage dump), exit code 2: easy to read in logs and scripts."""
+
+    def error(self, message):
+        self.exit(self.fail(message))
+
+    def fail(self, message: str) -> int:
+        """Print the one-line error; return the exit code 2 (for a main() that returns its code)."""
+        self._print_message(f"{self.prog}: error: {message} (see --help)\n", sys.stderr)
+        return 2
+
+
+def raising_errors(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Make the parser raise UsageError instead of exiting, to check a command line in-process."""
+    def fail(message):
+        raise UsageError(message)
+    parser.error = fail
+    return parser
+
+
+def positive_float(text: str) -> float:
+    """An argparse type: a finite number > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
+    return value
+
+
+def port_number(text: str) -> int:
+    """An argparse type: a TCP port, 1..65535."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a port number") from None
+    if not 1 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"a port number lies in 1..65535, got {value}")
+    return value
+
+
+def add_device_argument(parser) -> None:
+    """--device NAME, defaulting to $IMUBUS_DEVICE, else imu0."""
+    parser.add_argument("--device", default=os.environ.get("IMUBUS_DEVICE", DEFAULT_DEVICE),
+                        help="device name, the <device> in imu/<device>/... (env IMUBUS_DEVICE; "
+                             "default %(default)s)")
+
+
 def make_parser(service: str, description: str) -> argparse.ArgumentParser:
     """An argument parser with the options every service shares (device, duration, logging, zenoh)."""
-    p = argparse.ArgumentParser(prog=f"imubus-{service}", description=description,
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--device", default=os.environ.get("IMUBUS_DEVICE", DEFAULT_DEVICE),
-                   help="device name, the <device> in imu/<device>/... (env IMUBUS_DEVICE)")
-    p.add_argument("--duration", type=float, default=None, metavar="SECONDS",
+    p = ArgumentParser(prog=f"imubus-{service}", description=description, formatter_class=HelpFormatter)
+    add_device_argument(p)
+    p.add_argument("--duration", type=positive_float, default=None, metavar="SECONDS",
                    help="stop after this many seconds (default: run until SIGINT/SIGTERM)")
-    p.add_argument("--status-period", type=float, default=1.0, metavar="SECONDS",
+    p.add_argument("--status-period", type=positive_float, default=1.0, metavar="SECONDS",
                    help="period of the JSON status report on imu/<device>/status/<service>")
     p.add_argument("--log-level", default=os.environ.get("IMUBUS_LOG_LEVEL", "INFO"),
                    choices=["DEBUG", "INFO", "WARNING", "ERROR"], help="log level (env IMUBUS_LOG_LEVEL)")
@@ -64,8 +127,10 @@ class Service:
 
     # -- lifetime -------------------------------------------------------------------------------
     def __enter__(self) -> "Service":
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        for sig in stopping.SIGNALS:
             signal.signal(sig, lambda *_: self.stop_event.set())
+        if stopping.requested():
+            self.stop_event.set()  # asked to stop while still starting: stop cleanly at once
         try:
             self.session = session.open_session(self.args)
         except (zenoh.ZError, ValueError) as e:

@@ -1,5 +1,9 @@
 """Entry point of imubus-acquire and `python -m imubus_acquire`."""
 
+from imubus_contract import stopping
+
+stopping.hold()  # before the imports below: a stop while they run is a clean stop
+
 from .service import main
 
 if __name__ == "__main__":

@@ -10,9 +10,9 @@ import time
 
 import zenoh
 
-from imubus_contract import codec, keys
+from imubus_contract import codec, keys, stopping
 from imubus_contract.messages import Kind
-from imubus_contract.service import Service, make_parser, setup_logging
+from imubus_contract.service import Service, make_parser, positive_float, setup_logging
 
 from .board import BoardParams, misalignment_matrix
 from .formats import DECODER_NAMES
@@ -33,13 +33,6 @@ def _positive_int(text: str) -> int:
     value = int(text)
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    value = float(text)
-    if not math.isfinite(value) or value <= 0:
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
     return value
 
 
@@ -132,10 +125,10 @@ def build_parser() -> argparse.ArgumentParser:
     ser.add_argument("--columns", metavar="MAP",
                      help=f"csv column map, a comma list of ax,ay,az,gx,gy,gz,t_us,seq,skip; ax..gz go to "
                           f"counts slots 0..5; without it: {DEFAULT_COLUMNS}")
-    ser.add_argument("--nominal-rate", type=_positive_float, metavar="HZ",
+    ser.add_argument("--nominal-rate", type=positive_float, metavar="HZ",
                      help="the device's sample rate, if known; without it the rate is estimated from the data")
     sim = p.add_argument_group("sim source")
-    sim.add_argument("--rate", type=_positive_float, default=DEFAULT_RATE_HZ, metavar="HZ", help="sample rate")
+    sim.add_argument("--rate", type=positive_float, default=DEFAULT_RATE_HZ, metavar="HZ", help="simulator sample rate")
     sim.add_argument("--seed", type=int, default=0, help="seed of the motion's variations and of the sensor noise")
     sim.add_argument("--zero-rate-volts", type=_volt_pair, metavar="XZ,YZ",
                      default=",".join(str(v) for v in _BOARD.gyro_zero_rate_v),
@@ -148,7 +141,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="motion script; default: the 60 s tour of rotations and shaking; six-faces: each "
                           "face down in turn, held 5 s (for accel-6pos); axis-map: swings about Y, then "
                           "about X, between level rests (for axis-map)")
-    sim.add_argument("--speed", type=_positive_float, default=1.0, metavar="FACTOR",
+    sim.add_argument("--speed", type=positive_float, default=1.0, metavar="FACTOR",
                      help="run simulated time FACTOR times faster than the wall clock (--rate samples per "
                           "simulated second, rate·FACTOR per wall-clock second)")
     sim.add_argument("--acc-offset", type=_triple, metavar="X,Y,Z",
@@ -268,43 +261,45 @@ def publish_serial(svc: Service, source: SerialSource) -> None:
         raw_pub.undeclare()
 
 
+def configure(args: argparse.Namespace) -> SerialSource | Simulator:
+    """The source the options describe (a serial port is not opened yet); ValueError if they do not go together."""
+    if args.source == "serial":
+        if args.port is None:
+            raise ValueError("--source serial needs --port PORT")
+        if args.record_csv is not None:
+            raise ValueError("--record-csv records the simulator; it does not go with --source serial")
+        return SerialSource.open(args.port, args.baud, args.format, args.columns, args.nominal_rate,
+                                 setup_logging("acquire", args.log_level))
+    if args.record_csv is not None and args.duration is None:
+        raise ValueError("--record-csv needs --duration SECONDS (of simulated time)")
+    return make_simulator(args)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run imubus-acquire; return the exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.source == "serial":
-        if args.port is None:
-            parser.error("--source serial needs --port PORT")
-        if args.record_csv is not None:
-            parser.error("--record-csv records the simulator; it does not go with --source serial")
-        try:
-            source = SerialSource.open(args.port, args.baud, args.format, args.columns, args.nominal_rate,
-                                       setup_logging("acquire", args.log_level))
-        except ValueError as e:
-            parser.error(str(e))
-        try:
-            with Service("acquire", args) as svc:
-                publish_serial(svc, source)
-        except (zenoh.ZError, PortConfigError) as e:
-            setup_logging("acquire", args.log_level).error("%s", e)
-            return 1
-        return 0
+    try:
+        source = configure(args)
+    except ValueError as e:
+        return parser.fail(str(e))
+    log = setup_logging("acquire", args.log_level)
     if args.record_csv is not None:
-        if args.duration is None:
-            parser.error("--record-csv needs --duration SECONDS (of simulated time)")
-        log = setup_logging("acquire", args.log_level)
+        stopping.release()  # offline: Ctrl-C interrupts
         try:
-            rows = record_csv(make_simulator(args), args.record_csv, args.duration)
+            rows = record_csv(source, args.record_csv, args.duration)
         except (OSError, ValueError) as e:
             log.error("cannot record %s: %s", args.record_csv, e)
             return 1
         log.info("wrote %d samples (%.3f s at %g Hz) to %s", rows, rows / args.rate, args.rate, args.record_csv)
         return 0
     try:
-        sim = make_simulator(args)
         with Service("acquire", args) as svc:
-            publish_sim(svc, sim, args.batch, args.speed)
-    except (zenoh.ZError, ValueError) as e:
-        setup_logging("acquire", args.log_level).error("%s", e)
+            if isinstance(source, SerialSource):
+                publish_serial(svc, source)
+            else:
+                publish_sim(svc, source, args.batch, args.speed)
+    except (zenoh.ZError, PortConfigError, ValueError) as e:
+        log.error("%s", e)
         return 1
     return 0

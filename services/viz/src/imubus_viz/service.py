@@ -19,9 +19,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from imubus_contract import codec, keys, messages
-from imubus_contract.service import Service, make_parser
+from imubus_contract.service import Service, make_parser, port_number
 
-MODES = ("spawn", "web", "grpc", "save")
+MODES = ("auto", "spawn", "web", "grpc", "save")
 DEFAULT_GRPC_PORT = 9876
 DEFAULT_WEB_PORT = 9090
 DEFAULT_CONNECT = f"rerun+http://127.0.0.1:{DEFAULT_GRPC_PORT}/proxy"
@@ -35,13 +35,14 @@ def build_parser():
     """The imubus-viz command line."""
     p = make_parser("viz", "Draw every imubus stream of a device (raw, calibrated, each attitude, truth, "
                            "service health) in rerun: a local viewer, a web viewer, a remote viewer or a file.")
-    p.add_argument("--mode", choices=MODES, default="spawn",
-                   help="spawn: start a local rerun viewer (falls back to web when no display is set); "
-                        "web: serve the web viewer for a browser; grpc: stream to a running viewer at --connect; "
-                        "save: only write --rrd")
+    p.add_argument("--mode", choices=MODES, default="auto",
+                   help="auto: spawn where there is a display, else web; spawn: start a local rerun viewer "
+                        "(falls back to web, with a warning, when no display is set); web: serve the web "
+                        "viewer for a browser; grpc: stream to a running viewer at --connect; save: only "
+                        "write --rrd")
     p.add_argument("--rrd", metavar="PATH", help="also write everything to this .rrd file (required by --mode save)")
-    p.add_argument("--web-port", type=int, default=DEFAULT_WEB_PORT, help="HTTP port of the web viewer (web mode)")
-    p.add_argument("--grpc-port", type=int, default=DEFAULT_GRPC_PORT,
+    p.add_argument("--web-port", type=port_number, default=DEFAULT_WEB_PORT, help="HTTP port of the web viewer (web mode)")
+    p.add_argument("--grpc-port", type=port_number, default=DEFAULT_GRPC_PORT,
                    help="port of the rerun gRPC server the viewer reads from (web and spawn modes)")
     p.add_argument("--bind", default="0.0.0.0", metavar="ADDRESS",
                    help="address the web viewer and gRPC server listen on (web mode); 127.0.0.1 keeps them local")
@@ -112,7 +113,9 @@ def open_outputs(args, log) -> Outputs:
     if args.rrd:
         sinks.append(rr.FileSink(args.rrd))
     mode = args.mode
-    if mode == "spawn" and not has_display():
+    if mode == "auto":
+        mode = "spawn" if has_display() else "web"
+    elif mode == "spawn" and not has_display():
         print("no display (DISPLAY and WAYLAND_DISPLAY are unset): serving the web viewer instead", flush=True)
         log.warning("no display: falling back from spawn to web mode")
         mode = "web"
@@ -244,16 +247,24 @@ def _work(q: queue.Queue, dispatcher: Dispatcher, svc: Service) -> None:
             deadline = time.monotonic() + GATHER_S
 
 
+def configure(args) -> None:
+    """Check that the options go together; ValueError if not."""
+    if args.mode == "save" and not args.rrd:
+        raise ValueError("--mode save needs --rrd PATH")
+    if args.queue_size < 1:
+        raise ValueError("--queue-size must be at least 1")
+
+
 def main(argv=None) -> int:
     """Run imubus-viz; returns the exit code (0 on a clean stop)."""
     from .privacy import disable_rerun_analytics
 
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.mode == "save" and not args.rrd:
-        parser.error("--mode save needs --rrd PATH")
-    if args.queue_size < 1:
-        parser.error("--queue-size must be at least 1")
+    try:
+        configure(args)
+    except ValueError as e:
+        return parser.fail(str(e))
     disable_rerun_analytics()  # before rerun starts anything, see privacy.py
     with Service("viz", args) as svc:
         try:

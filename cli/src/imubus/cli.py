@@ -1,0 +1,32 @@
+"""The `imubus` command: subcommands that drive the whole pipeline."""
+
+import sys
+
+from imubus_contract.service import ArgumentParser
+
+from . import evaluate, up
+
+
+def build_parser() -> ArgumentParser:
+    """The imubus command line, with a subcommand each."""
+    parser = ArgumentParser(
+        prog="imubus", description="A modular IMU attitude pipeline over Eclipse Zenoh.",
+        epilog="Each service is also a command of its own: imubus-acquire, imubus-calibrate, "
+               "imubus-fuse, imubus-viz; imubus-vdev is a virtual serial IMU on a pseudo-terminal "
+               "(see their --help).")
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=ArgumentParser)
+    up.add_parser(commands)
+    evaluate.add_parser(commands)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Dispatch `imubus <command> ...`; returns the exit code."""
+    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = parser.parse_args(argv)
+    args.argv = argv  # the command as typed, for the reports that say how they were made
+    if args.command is None:
+        parser.print_help()
+        return 2
+    return args.run(args)
