@@ -33,7 +33,8 @@ from imubus_acquire.formats import make_decoder, make_encoder  # noqa: E402
 from imubus_acquire.formats.base import Frame  # noqa: E402
 from imubus_acquire.formats.frame import FrameDecoder  # noqa: E402
 from imubus_acquire.serial_source import RawAssembler, SerialLink, SerialSource  # noqa: E402
-from imubus_acquire.vdev import CSV_COLUMNS, SimSamples  # noqa: E402
+from imubus_acquire.formats.csv_counts import DEFAULT_COLUMNS as CSV_COLUMNS  # noqa: E402
+from imubus_acquire.vdev import SimSamples  # noqa: E402
 
 CHUNK = 4096
 FORMATS = {  # format: (encoder options, decoder options, samples to encode)

@@ -143,7 +143,11 @@ def test_a_deliberate_edit_is_accepted_with_the_id_the_message_gives(tmp_path):
 
 def test_default_directory_and_file_name(tmp_path, monkeypatch):
     monkeypatch.delenv(calmod.ENV_DIR, raising=False)
-    assert str(default_dir()) == "calibrations"
+    monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "data"))
+    assert default_dir() == tmp_path / "data" / "imubus" / "calibrations"  # per user, not the working directory
+    monkeypatch.delenv("XDG_DATA_HOME")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert default_dir() == tmp_path / "home" / ".local" / "share" / "imubus" / "calibrations"
     monkeypatch.setenv(calmod.ENV_DIR, str(tmp_path / "cals"))
     cal = full()
     assert default_path("imu0", cal.id) == tmp_path / "cals" / f"imu0-{cal.id}.toml"

@@ -14,6 +14,7 @@ from conftest import wait_until
 from imubus_acquire import vdev
 from imubus_acquire.formats import make_decoder, make_encoder
 from imubus_acquire.formats.base import Frame
+from imubus_acquire.formats.csv_counts import DEFAULT_COLUMNS
 from imubus_acquire.record import record_csv
 from imubus_acquire.sim import Simulator
 
@@ -30,7 +31,7 @@ def _read_for(port: serial.Serial, seconds: float) -> bytes:
 
 def _device(tmp_path, fmt="frame", rate=200.0, **kw) -> vdev.VirtualDevice:
     samples = vdev.SimSamples(rate, 3, fmt == "mavlink")
-    encoder = make_encoder(fmt, columns=vdev.CSV_COLUMNS if fmt == "csv" else None)
+    encoder = make_encoder(fmt, columns=DEFAULT_COLUMNS if fmt == "csv" else None)
     faults = kw.pop("faults", vdev.Faults())
     return vdev.VirtualDevice(samples, encoder, tmp_path / "imu", faults, **kw)
 

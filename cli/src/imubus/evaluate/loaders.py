@@ -91,7 +91,10 @@ def load(path: str | Path, raw_zero_rate_s: float = 2.0, name: str | None = None
 
 
 def _load_csv(path: Path, name: str) -> Recording:
-    if not set(TRUTH_COLUMNS) <= set(header(path)):
+    columns = header(path)
+    if not columns:
+        raise RecordingError(f"{path}: the file is empty")
+    if not set(TRUTH_COLUMNS) <= set(columns):
         raise RecordingError(f"{path}: no ground truth (columns {','.join(TRUTH_COLUMNS)}); a simulator "
                              "recording is evaluated from its raw file (imubus-acquire --record-csv), "
                              "which holds the truth")

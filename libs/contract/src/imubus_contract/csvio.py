@@ -49,7 +49,7 @@ def check_time(path: str | Path, t: np.ndarray) -> None:
     steps = np.diff(t)
     if np.any(steps <= 0):
         row = int(np.argmax(steps <= 0)) + 3
-        raise CsvError(f"{path}:{row}: column t: time does not increase ({t[row - 3]!r} then {t[row - 2]!r})")
+        raise CsvError(f"{path}:{row}: column t: time does not increase ({float(t[row - 3])!r} then {float(t[row - 2])!r})")
 
 
 def write_columns(path: str | Path, columns: dict[str, np.ndarray], fmt: str = "%.9g") -> None:

@@ -26,15 +26,16 @@ from pathlib import Path
 import numpy as np
 
 from imubus_contract import csvio
+from imubus_contract.service import ArgumentParser, HelpFormatter
 
 from .board import BoardParams, readings
 from .formats import make_encoder
 from .formats.base import Encoder, Frame
+from .formats.csv_counts import DEFAULT_COLUMNS
 from .motion import G0
 from .sim import Simulator
 
 DEFAULT_LINK = "/tmp/imubus-vdev"
-CSV_COLUMNS = "ax,ay,az,gx,gy,t_us"  # the csv format it writes: the board's five counts, then micros()
 RECORDING_COLUMNS = ["t", "AdcRx", "AdcRy", "AdcRz", "AdcGyroXZ", "AdcGyroYZ"]
 BLOCK_S = 0.1  # samples are simulated this much at a time, then sent on their schedule
 UART_BUFFER = 256  # bytes a baud-limited device can queue before it drops a sample
@@ -396,16 +397,20 @@ def _positive(text: str) -> float:
 
 def build_parser() -> argparse.ArgumentParser:
     """The imubus-vdev command line."""
-    p = argparse.ArgumentParser(
-        prog="imubus-vdev", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    p = ArgumentParser(
+        prog="imubus-vdev", formatter_class=HelpFormatter,
         description="A virtual serial IMU: opens a pseudo-terminal, points --link at it and writes the "
                     "simulated Acc_Gyro board's samples (or a recording's) in a wire format, with optional "
                     "faults and unplugs. Prints 'port: PATH' on stdout once the port exists; read it with "
                     "imubus-acquire --source serial --port PATH.")
     p.add_argument("--format", required=True, choices=["acc_gyro", "csv", "frame", "mavlink"],
-                   help="wire format: acc_gyro lines AdcRx,..,AdcGyroYZ,t_us; csv lines with the column map "
-                        f"{CSV_COLUMNS}; frame: binary frames of 5 counts; mavlink: HIGHRES_IMU messages "
+                   help="wire format: acc_gyro lines AdcRx,..,AdcGyroYZ,t_us; csv lines of integers in the "
+                        "order of --columns; frame: binary frames of 5 counts; mavlink: HIGHRES_IMU messages "
                         "with the simulator's specific force and body rates in SI units")
+    p.add_argument("--columns", default=DEFAULT_COLUMNS, metavar="MAP",
+                   help="with --format csv: the columns of each line, as imubus-acquire --columns names "
+                        "them (the board has no Z gyro: gz is 0); the default is acquire's, so the two "
+                        "work together without options")
     p.add_argument("--rate", type=_positive, default=200.0, metavar="HZ",
                    help="sample rate (with --from-csv: the recording's own timing is used)")
     p.add_argument("--link", default=DEFAULT_LINK, metavar="PATH",
@@ -451,7 +456,11 @@ def main(argv: list[str] | None = None) -> int:
     except csvio.CsvError as e:
         print(f"imubus-vdev: {e}", file=sys.stderr)
         return 2
-    encoder = make_encoder(args.format, columns=CSV_COLUMNS if args.format == "csv" else None)
+    try:
+        encoder = make_encoder(args.format, columns=args.columns if args.format == "csv" else None)
+    except ValueError as e:
+        print(f"imubus-vdev: error: --columns: {e}", file=sys.stderr)
+        return 2
     device = VirtualDevice(samples, encoder, link,
                            Faults(args.drop, args.garbage, args.corrupt, args.seed),
                            Uart(args.baud_limit) if args.baud_limit else None,
@@ -468,7 +477,7 @@ def main(argv: list[str] | None = None) -> int:
             announced.append(path)
 
     log.info("%s at %g Hz on %s%s", args.format, samples.rate_hz, link,
-             f" (columns {CSV_COLUMNS})" if args.format == "csv" else "")
+             f" (columns {args.columns})" if args.format == "csv" else "")
     try:
         device.run(stop, args.duration, on_plug)
     except OSError as e:

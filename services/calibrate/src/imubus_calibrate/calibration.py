@@ -210,8 +210,11 @@ def now_utc() -> str:
 
 
 def default_dir() -> Path:
-    """Where calibrations are saved: $IMUBUS_CALIBRATION_DIR, else ./calibrations."""
-    return Path(os.environ.get(ENV_DIR) or "calibrations")
+    """Where calibrations are saved: $IMUBUS_CALIBRATION_DIR, else the user's data directory (XDG)."""
+    if os.environ.get(ENV_DIR):
+        return Path(os.environ[ENV_DIR])
+    data = os.environ.get("XDG_DATA_HOME") or os.path.join(os.path.expanduser("~"), ".local", "share")
+    return Path(data) / "imubus" / "calibrations"
 
 
 def default_path(device: str, id: str, directory=None) -> Path:

@@ -11,7 +11,7 @@ from imubus_contract import codec, keys, messages
 from imubus_contract.service import Service
 
 from .bias import BiasParams, BiasTracker
-from .calibration import Calibration, default_path
+from .calibration import Calibration, default_dir, default_path
 from .convert import Conversion, finite_rows
 from .profiles import Profile
 from .zero_rate import Stillness, Verdict, ZeroRateMeter, channel_labels
@@ -289,8 +289,9 @@ def run(args: argparse.Namespace, profile: Profile, still: Stillness, calibratio
         sub = svc.session.declare_subscriber(keys.raw(svc.device), on_raw)
         queryables = [svc.session.declare_queryable(cal_key, on_calibration),
                       svc.session.declare_queryable(zero_key, on_zero_rate)]
-        svc.log.info("calibrating %s -> %s with profile %s; queryables %s and %s", keys.raw(svc.device),
-                     keys.calibrated(svc.device), profile.name, cal_key, zero_key)
+        svc.log.info("calibrating %s -> %s with profile %s; queryables %s and %s; new calibrations are "
+                     "saved in %s", keys.raw(svc.device), keys.calibrated(svc.device), profile.name, cal_key,
+                     zero_key, (save_dir or default_dir()).resolve())
         svc.wait()
         for q in queryables:
             q.undeclare()

@@ -72,7 +72,7 @@ def build_parser(name: str) -> argparse.ArgumentParser:
     add_profile_arguments(p)
     p.add_argument("--output", metavar="FILE",
                    help="where to save the calibration (default: <device>-<id>.toml in $IMUBUS_CALIBRATION_DIR, "
-                        "else ./calibrations)")
+                        "else ~/.local/share/imubus/calibrations)")
     p.add_argument("--input", metavar="RAW.csv",
                    help="read raw counts from a CSV (columns t and the profile's channels, e.g. the simulator's "
                         "--record-csv output) instead of imu/<device>/raw; implies --non-interactive")
