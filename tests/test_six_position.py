@@ -149,10 +149,13 @@ def test_motion_noise_and_tilt_make_windows_not_still():
     assert still.still and still.reason == ""
     turning = assess(*_stream([_swing(1.0)], rng), limits)
     assert not turning.still and "gyro 1 std" in turning.reason and "acc y std" in turning.reason
+    assert turning.reason.endswith(": the device is rotating")
     shaking = assess(*_stream([(1.0, [0, 0, 1], [0, 0])], rng, acc_noise=0.05), limits)
-    assert not shaking.still and "acc x std" in shaking.reason
+    assert not shaking.still and "acc x std" in shaking.reason and shaking.motion == "shaking"
+    # |acc| is judged on every sample, the worst one named.
     falling = assess(*_stream([(1.0, [0, 0, 0.5], [0, 0])], rng), limits)
-    assert not falling.still and re.fullmatch(r"\|acc\| 0\.(49|50)\d g outside 1 ± 0\.3 g", falling.reason)
+    assert not falling.still and re.fullmatch(r"\|acc\| 0\.4[89]\d g outside 1 ± 0\.1 g: the device is accelerating",
+                                              falling.reason)
 
 
 def test_segment_finds_the_still_runs_between_moves():
@@ -165,16 +168,22 @@ def test_segment_finds_the_still_runs_between_moves():
     assert np.allclose(runs[1].mean_g, [0, 1, 0], atol=0.001)
 
 
-def test_a_slow_turn_the_gyro_misses_splits_a_run():
-    # 1°/s: below the gyro's std threshold, but the direction turns by more than max_turn_deg.
+def test_a_slow_turn_the_gyro_misses_is_not_still():
+    # 1°/s: below the gyro's std threshold and the accelerometer's, but the direction turns by
+    # more than max_turn_deg within each window.
     n = int(6 * RATE)
     angle = np.radians(np.arange(n) / RATE)
     up = np.column_stack([np.zeros(n), np.sin(angle), np.cos(angle)])
     rng = np.random.default_rng(3)
     t, acc, gyro = _stream([(6.0, up, [0, 1.0])], rng)
     windows = WindowSplitter().feed(t, acc, gyro)
+    assert not any(w.still for w in windows) and still_runs(windows) == []
+    assert all(w.reasons == (f"acc direction turned {w.turn_deg:.1f} deg in 1.0 s, limit 0.5",) for w in windows)
+    assert all(w.turn_deg == pytest.approx(1.0, abs=0.1) for w in windows)
+    # Below max_turn_deg per window, the turn still splits a run once it adds up.
+    windows = WindowSplitter(StillLimits(max_turn_deg=1.5)).feed(t, acc, gyro)
     assert all(w.still for w in windows)
-    assert len(still_runs(windows)) >= 5
+    assert len(still_runs(windows, StillLimits(max_turn_deg=1.5))) >= 3
     assert turn_deg([0, 0, 1], [0, 1, 0]) == pytest.approx(90)
 
 

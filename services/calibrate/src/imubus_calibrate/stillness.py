@@ -1,51 +1,88 @@
-"""Stillness of a sample stream: consecutive windows of sensor time, each still or not, with its mean.
+"""Rest: the one test of whether the device is still, for the zero rate, the wizards and the bias.
 
-A window is still when every accelerometer axis and every gyro channel varies little (standard
-deviations, so unknown zero levels do not matter) and |mean acc| is near 1 g. Still windows in a
-row whose mean directions agree form a still run: one position of the device.
+A window of sensor time is at rest when
+- no gyro channel varies: its std is below gyro_std_dps (a std, so an unknown zero level does
+  not matter);
+- the accelerometer's direction does not turn: the turn over the window, from the least-squares
+  trend of each axis, is below max_turn_deg (a steady rotation keeps every std and |acc| flat:
+  only the direction of gravity shows it);
+- the accelerometer does not shake: each axis' std about that trend is below acc_std_g;
+- every |acc| is within 1 g ± acc_norm_tol_g (no linear acceleration).
+Each failed test gives a reason with its figure; the window's one-line reason also names the
+motion they show: rotating if the gyro varies, else shaking if the accelerometer does, else
+rotating if its direction turns, else accelerating (|acc| is off). Still windows in a row whose
+mean directions agree form a still run: one position of the device.
 """
 
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
 _EPS = 1e-9  # relative slack so that a window of exactly window_s counts as full
+_MOTION_OF = (("gyro", "rotating"), ("acc", "shaking"), ("turn", "rotating"), ("norm", "accelerating"))
 
 
 @dataclass(frozen=True)
 class StillLimits:
-    """What counts as still (g, deg/s, s)."""
+    """What counts as at rest over one window (s, deg/s, g, deg)."""
 
     window_s: float = 1.0  # length of one window of sensor time
-    # Per-axis std below this, g: about 3 counts of the 10-bit Acc_Gyro board, well above its
-    # noise and quantisation at rest, below the wobble of a device held by hand.
-    acc_std_g: float = 0.02
-    # Per-channel std below this, deg/s: about 1.2 counts of the Acc_Gyro board's gyro.
+    # Per-channel std below this, deg/s: about 1.2 counts of the 10-bit Acc_Gyro board's gyro,
+    # above its quantisation and noise at rest, far below any deliberate motion.
     gyro_std_dps: float = 2.0
-    norm_tol_g: float = 0.3  # |mean acc| within 1 g ± this (wide: the scale is not calibrated yet)
-    max_turn_deg: float = 0.5  # still windows belong to one run if their directions differ less than this
+    # Per-axis std about the trend below this, g: about 3 counts of the Acc_Gyro board, well above
+    # its noise and quantisation at rest, below the wobble of a device held by hand.
+    acc_std_g: float = 0.02
+    acc_norm_tol_g: float = 0.1  # every |acc| within 1 g ± this
+    # The acc direction turns less than this over the window, deg: a rotation it lets through is
+    # below max_turn_deg / window_s (0.5 deg/s by default), while the turn the Acc_Gyro board's
+    # 1-count noise shows at rest over 1 s at 100 Hz is about 0.13 deg (rms). Still windows also
+    # belong to one run only while their mean directions differ less than this.
+    max_turn_deg: float = 0.5
 
     def __post_init__(self):
-        for name in ("window_s", "acc_std_g", "gyro_std_dps", "norm_tol_g", "max_turn_deg"):
+        for name in ("window_s", "gyro_std_dps", "acc_std_g", "acc_norm_tol_g", "max_turn_deg"):
             value = getattr(self, name)
-            if not (np.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be a positive number, got {value}")
+            if not (isinstance(value, (int, float)) and np.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive number, got {value!r}")
 
 
 @dataclass(frozen=True)
 class Window:
-    """One window of samples: sensor times (s), acceleration (g) and gyro rates (deg/s)."""
+    """One window of samples (sensor times s, acceleration g, gyro rates deg/s) and its rest test."""
 
     t: np.ndarray  # (n,)
     acc_g: np.ndarray  # (n, 3)
     gyro_dps: np.ndarray  # (n, channels)
-    still: bool
-    reasons: tuple[str, ...] = ()  # why it is not still, e.g. 'gyro 0 std 12.3 deg/s > 2'
+    gyro_std_dps: tuple[float, ...]  # std of each gyro channel, deg/s
+    acc_std_g: tuple[float, float, float]  # std of each acc axis about its trend, g
+    acc_norm_g: tuple[float, float]  # smallest and largest |acc|, g
+    turn_deg: float  # how far the acc direction turned over the window, deg
+    reasons: tuple[str, ...] = ()  # the failed tests, e.g. 'gyro XZ std 12.3 deg/s > 2'
+    motion: str = ""  # what they show: 'rotating', 'shaking' or 'accelerating'
+
+    @property
+    def still(self) -> bool:
+        """Whether every test passed."""
+        return not self.reasons
+
+    @property
+    def reason(self) -> str:
+        """Why the window is not at rest, one line naming the motion ('' when still)."""
+        if self.still:
+            return ""
+        return f"{'; '.join(self.reasons)}: the device is {self.motion}"
 
     @property
     def n(self) -> int:
         """Samples in the window."""
         return len(self.t)
+
+    @property
+    def t_start_s(self) -> float:
+        """Sensor time of the first sample, s."""
+        return float(self.t[0])
 
     @property
     def duration_s(self) -> float:
@@ -63,29 +100,69 @@ class Window:
         m = self.mean_g
         return m / max(float(np.linalg.norm(m)), 1e-12)
 
-    @property
-    def reason(self) -> str:
-        """The failed tests joined into one line ('' when still)."""
-        return "; ".join(self.reasons)
-
 
 def assess(t, acc_g, gyro_dps, limits: StillLimits, names=None) -> Window:
-    """One window's verdict; names labels the gyro channels in reasons (default their index)."""
+    """One window's rest test (t s (n,), acc g (n, 3), gyro deg/s (n, k)); names label the gyro channels."""
+    t = np.asarray(t, dtype=float)
     acc_g, gyro_dps = np.asarray(acc_g, dtype=float), np.asarray(gyro_dps, dtype=float)
     names = names or [str(i) for i in range(gyro_dps.shape[1])]
-    reasons = []
-    acc_std = acc_g.std(axis=0)
-    for axis, s in zip("xyz", acc_std):
-        if not s < limits.acc_std_g:
-            reasons.append(f"acc {axis} std {s:.3g} g > {limits.acc_std_g:g}")
-    for name, s in zip(names, gyro_dps.std(axis=0)):
-        if not s < limits.gyro_std_dps:
-            reasons.append(f"gyro {name} std {s:.3g} deg/s > {limits.gyro_std_dps:g}")
-    norm = float(np.linalg.norm(acc_g.mean(axis=0)))
-    if not abs(norm - 1) <= limits.norm_tol_g:
-        reasons.append(f"|acc| {norm:.3f} g outside 1 ± {limits.norm_tol_g:g} g")
-    return Window(t=np.asarray(t, dtype=float), acc_g=acc_g, gyro_dps=gyro_dps, still=not reasons,
-                  reasons=tuple(reasons))
+    gyro_std = gyro_dps.std(axis=0)
+    slope, residual = _trend(t, acc_g)
+    acc_std = residual.std(axis=0)
+    norms = np.linalg.norm(acc_g, axis=1)
+    n = len(t)
+    duration = float(t[-1] - t[0]) * n / max(n - 1, 1)
+    turn = _turn_deg(slope, acc_g.mean(axis=0), duration)
+    failed = []  # (reason, test)
+    failed += [(f"gyro {name} std {s:.3g} deg/s > {limits.gyro_std_dps:g}", "gyro")
+               for name, s in zip(names, gyro_std) if not s < limits.gyro_std_dps]
+    if not turn < limits.max_turn_deg:
+        failed.append((f"acc direction turned {turn:.1f} deg in {duration:.1f} s, limit {limits.max_turn_deg:g}",
+                       "turn"))
+    failed += [(f"acc {axis} std {s:.3g} g > {limits.acc_std_g:g}", "acc")
+               for axis, s in zip("xyz", acc_std) if not s < limits.acc_std_g]
+    worst = max((float(norms.min()), float(norms.max())), key=lambda g: abs(g - 1))
+    if not abs(worst - 1) <= limits.acc_norm_tol_g:
+        failed.append((f"|acc| {worst:.3f} g outside 1 ± {limits.acc_norm_tol_g:g} g", "norm"))
+    # The first failed test in this order names the motion: a rotation the gyro shows spreads the
+    # accelerometer too, and a shaking accelerometer makes its own turn figure noisy.
+    tests = {test for _, test in failed}
+    motion = next((m for test, m in _MOTION_OF if test in tests), "")
+    return Window(t=t, acc_g=acc_g, gyro_dps=gyro_dps, gyro_std_dps=tuple(float(s) for s in gyro_std),
+                  acc_std_g=tuple(float(s) for s in acc_std), acc_norm_g=(float(norms.min()), float(norms.max())),
+                  turn_deg=turn, reasons=tuple(r for r, _ in failed), motion=motion)
+
+
+def _trend(t: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares slope of each column of x against t (per s), and what is left about that line."""
+    tc = t - t.mean()
+    xc = x - x.mean(axis=0)
+    stt = float(tc @ tc)
+    slope = (tc @ xc) / stt if stt > 0 else np.zeros(x.shape[1])
+    return slope, xc - np.outer(tc, slope)
+
+
+def _turn_deg(slope_g_per_s: np.ndarray, mean_g: np.ndarray, duration_s: float) -> float:
+    """Turn of the acc direction over duration_s, deg: the slope across the mean direction, over |mean|."""
+    norm = max(float(np.linalg.norm(mean_g)), 1e-12)
+    up = mean_g / norm
+    across = slope_g_per_s - (slope_g_per_s @ up) * up  # along the mean it is a change of |acc|, not a turn
+    return float(np.degrees(np.linalg.norm(across) / norm * duration_s))
+
+
+def covers(t_first, t_last, n, window_s: float):
+    """Whether n >= 2 samples from t_first to t_last (s) fill window_s: n samples span n periods."""
+    return (t_last - t_first) * n / (n - 1) >= window_s * (1 - _EPS)
+
+
+def window_end(t_s, window_s: float) -> int | None:
+    """Index of the last sample of the first full window starting at t_s[0], or None if none yet."""
+    t = np.asarray(t_s, dtype=float)
+    if len(t) < 2:
+        return None
+    j = np.arange(1, len(t))
+    full = covers(t[0], t[1:], j + 1, window_s)
+    return int(np.argmax(full)) + 1 if full.any() else None
 
 
 class WindowSplitter:
@@ -119,20 +196,43 @@ class WindowSplitter:
             cut = back[-1] + 1
             t, acc, gyro = t[cut:], acc[cut:], gyro[cut:]
         out = []
-        while (j := _window_end(t, self.limits.window_s)) is not None:
+        while (j := window_end(t, self.limits.window_s)) is not None:
             out.append(assess(t[:j + 1], acc[:j + 1], gyro[:j + 1], self.limits, self.names))
             t, acc, gyro = t[j + 1:], acc[j + 1:], gyro[j + 1:]
         self._t, self._acc, self._gyro = t, acc, gyro
         return out
 
 
-def _window_end(t: np.ndarray, window_s: float) -> int | None:
-    """Index of the last sample of the first full window starting at t[0] (n samples span n periods)."""
-    if len(t) < 2:
-        return None
-    j = np.arange(1, len(t))
-    full = (t[1:] - t[0]) * (j + 1) / j >= window_s * (1 - _EPS)
-    return int(np.argmax(full)) + 1 if full.any() else None
+class RestWatch:
+    """The streaming form of assess: the last window_s of samples, assessed again every tenth of a window.
+
+    push adds one sample and returns the new Window when it assesses (None otherwise; the last
+    Window stands in between). restart forgets the samples: a window never spans a gap.
+    """
+
+    HOPS = 10  # assessments per window: a motion shows a tenth of a window late at most, at a tenth of the cost
+
+    def __init__(self, limits: StillLimits = StillLimits(), names=None):
+        self.limits = limits
+        self.names = names
+        self.restart()
+
+    def restart(self) -> None:
+        """Forget the samples (after a gap, a step back in time or a bad sample)."""
+        self._samples = deque()  # (t s, ax, ay, az g, gyro deg/s...) rows, oldest first
+        self._next_t = -np.inf  # sensor time of the next assessment
+
+    def push(self, t: float, acc_g, gyro_dps) -> Window | None:
+        """One sample (t s, acc g (3,), gyro deg/s (k,)); the window ending here if assessed now."""
+        s, window_s = self._samples, self.limits.window_s
+        s.append((t, *acc_g, *gyro_dps))
+        while len(s) > 2 and covers(s[1][0], t, len(s) - 1, window_s):
+            s.popleft()  # the newer samples alone fill the window
+        if t < self._next_t or len(s) < 2 or not covers(s[0][0], t, len(s), window_s):
+            return None
+        self._next_t = t + window_s / self.HOPS * (1 - _EPS)
+        rows = np.array(s)
+        return assess(rows[:, 0], rows[:, 1:4], rows[:, 4:], self.limits, self.names)
 
 
 @dataclass(frozen=True)

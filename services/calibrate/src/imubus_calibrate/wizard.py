@@ -6,7 +6,6 @@ axis_map); this module only prompts, shows progress, prints the results and save
 """
 
 import argparse
-import math
 import queue
 import sys
 import threading
@@ -27,11 +26,15 @@ from .calibration import Calibration
 from .convert import Conversion
 from .offline import read_raw
 from .profiles import Profile, add_profile_arguments, profile_from_args
+from .options import add_still_arguments, positive, still_limits
 from .stillness import StillLimits, WindowSplitter
 
 WIZARDS = ("accel-6pos", "axis-map")
 _CSV_CHUNK = 50  # samples per step when reading a file
 _POLL_S = 0.1  # longest wait for samples before checking the deadline again
+# The wizards read the accelerometer through the datasheet values, which accel-6pos is there to
+# correct: before it, a face may read well beyond 1 g ± 0.1, so |acc| is judged more loosely.
+WIZARD_LIMITS = StillLimits(acc_norm_tol_g=0.3)
 
 DESCRIPTIONS = {
     "accel-6pos": (
@@ -49,16 +52,6 @@ DESCRIPTIONS = {
 
 class Refused(Exception):
     """The calibration cannot be completed; the message says why."""
-
-
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"{text!r} must be a positive number")
-    return value
 
 
 def build_parser(name: str) -> argparse.ArgumentParser:
@@ -80,18 +73,14 @@ def build_parser(name: str) -> argparse.ArgumentParser:
                    help="do not wait for Enter: take each step as the data shows it (e.g. driven by the "
                         "simulator's --motion six-faces or axis-map)")
     hold = 3.0 if name == "accel-6pos" else 2.0
-    p.add_argument("--hold", type=_positive, default=hold, metavar="S",
+    p.add_argument("--hold", type=positive, default=hold, metavar="S",
                    help="seconds of stillness to average per position" if name == "accel-6pos"
                    else "seconds of level stillness before the turns")
-    p.add_argument("--timeout", type=_positive, default=300.0, metavar="S",
+    p.add_argument("--timeout", type=positive, default=300.0, metavar="S",
                    help="give up after this many seconds (wall clock), saying what was still missing")
-    s = p.add_argument_group("stillness", "a window of sensor time is still when every axis varies little")
-    s.add_argument("--window", type=_positive, default=StillLimits.window_s, metavar="S",
-                   help="length of one stillness window, seconds of sensor time")
-    s.add_argument("--still-acc-std", type=_positive, default=StillLimits.acc_std_g, metavar="G",
-                   help="still if each accelerometer axis' standard deviation is below this, g")
-    s.add_argument("--still-gyro-std", type=_positive, default=StillLimits.gyro_std_dps, metavar="DPS",
-                   help="still if each gyro channel's standard deviation is below this, deg/s")
+    s = p.add_argument_group("stillness", "a window of sensor time is at rest when the gyro and the accelerometer "
+                             "vary little and the accelerometer's direction does not turn (docs/calibration.md)")
+    add_still_arguments(s, WIZARD_LIMITS, "length of one stillness window, seconds of sensor time", "--window")
     return p
 
 
@@ -489,7 +478,7 @@ def main(argv: list[str] | None = None) -> int:
         profile = profile_from_args(args)
     except ValueError as e:
         parser.error(str(e))
-    limits = StillLimits(window_s=args.window, acc_std_g=args.still_acc_std, gyro_std_dps=args.still_gyro_std)
+    limits = still_limits(args)
     seconds = args.timeout if args.duration is None else min(args.timeout, args.duration)
     term = Terminal()
     try:
