@@ -9,7 +9,8 @@ from imubus_calibrate import convert
 from imubus_calibrate.__main__ import main
 from imubus_calibrate.convert import Conversion
 from imubus_calibrate.profiles import load_profile
-from imubus_calibrate.zero_rate import Stillness, ZeroRateMeter, assess, window_end
+from imubus_calibrate.stillness import StillLimits, window_end
+from imubus_calibrate.zero_rate import ZeroRateMeter, measure
 from imubus_contract import messages
 from imubus_contract.csvio import read_columns
 
@@ -159,14 +160,14 @@ def test_moving_device_is_refused_with_the_reason_then_retried():
     moving[:, 3] += np.round(8 * np.sin(np.arange(200) / 5)).astype(int)  # XZ channel swings ±13 deg/s
     t2, still = synthetic(100, t0=2.0, seed=1)
     t3, shaken = synthetic(100, acc=(0.0, 0.0, 1.3), t0=3.0, seed=2)
-    meter = ZeroRateMeter(P, Stillness(window_s=1.0, gyro_std_dps=1.0, acc_tol_g=0.1))
+    meter = ZeroRateMeter(P, StillLimits(window_s=1.0, gyro_std_dps=1.0, acc_norm_tol_g=0.1))
     verdicts = meter.feed(t1, moving)
     assert [v.still for v in verdicts] == [False, False]
     assert verdicts[0].reasons[0].startswith("gyro XZ std ") and "deg/s > 1" in verdicts[0].reason
     assert verdicts[0].stats.gyro_std_dps[0] > 5 and verdicts[0].stats.gyro_std_dps[1] < 1
     assert meter.state == "measuring" and meter.zero_v is None
     # |acc| far from 1 g is refused too, naming the figure.
-    v = assess(t3, shaken, P, Stillness())
+    v = measure(t3, shaken, P, StillLimits())
     assert not v.still and v.reasons == (f"|acc| {v.stats.acc_norm_max_g:.3f} g outside 1 ± 0.1 g",)
     assert v.stats.acc_norm_max_g == pytest.approx(1.3, abs=0.03)
     # The next still window is accepted.
@@ -177,7 +178,7 @@ def test_moving_device_is_refused_with_the_reason_then_retried():
 def test_zero_rate_times_out_with_a_clear_message():
     t, counts = synthetic(1200, rate_hz=100.0)
     counts[:, 4] += np.round(10 * np.sin(np.arange(1200) / 3)).astype(int)
-    meter = ZeroRateMeter(P, Stillness(window_s=1.0, timeout_s=5.0))
+    meter = ZeroRateMeter(P, StillLimits(window_s=1.0), timeout_s=5.0)
     verdicts, used = feed_in_batches(meter, t, counts)
     assert meter.state == "timed_out" and meter.zero_v is None
     assert len(verdicts) == 5 and not any(v.still for v in verdicts)
@@ -202,7 +203,7 @@ def test_window_end():
     assert window_end(np.arange(99) / 100, 1.0) is None
     assert window_end(np.arange(150) / 100, 1.0) == 99
     with pytest.raises(ValueError):
-        Stillness(window_s=0)
+        StillLimits(window_s=0)
 
 
 # -- offline CLI ------------------------------------------------------------------------------------

@@ -1,7 +1,6 @@
 """`imubus eval`: tables, JSON and plots from simulator and BROAD recordings, checked against independent sums."""
 
 import json
-import math
 
 import numpy as np
 import pytest
@@ -14,7 +13,7 @@ from imubus_acquire.record import record_csv
 from imubus_acquire.sim import Simulator
 from imubus_calibrate import offline
 from imubus_calibrate.profiles import profiles
-from imubus_calibrate.zero_rate import Stillness
+from imubus_calibrate.stillness import StillLimits
 from imubus_contract import csvio, frames
 from imubus_contract.messages import GYRO_Z_ABSENT
 from imubus_fuse import attitude, filters
@@ -57,7 +56,7 @@ def test_sim_recording_tables_json_plots_and_tuning(sim_files, tmp_path, capsys)
     scores = data["results"]["sim1"]["starlino"]
     # The overall RMSE, recomputed the documented way: calibrate to a file, fuse it, compare with the truth.
     cal = tmp_path / "cal.csv"
-    offline.calibrate_file(str(test_file), str(cal), profiles["acc_gyro"], Stillness(window_s=2.0, timeout_s=math.inf))
+    offline.calibrate_file(str(test_file), str(cal), profiles["acc_gyro"], StillLimits(window_s=2.0))
     c = csvio.read_columns(cal, ["t", "ax", "ay", "az", "gx", "gy", "gz"])
     truth = csvio.read_columns(test_file, ["qw", "qx", "qy", "qz"])
     res = attitude.run(filters.create("starlino"), c["t"], np.column_stack([c["gx"], c["gy"], c["gz"]]),

@@ -1,7 +1,6 @@
 """Recordings with ground truth: BROAD-layout CSV files, and raw simulator recordings calibrated in-process."""
 
 import csv
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -110,11 +109,11 @@ def _load_raw(path: Path, name: str, zero_rate_s: float) -> Recording:
     # The calibrate package's own offline conversion, so the figures are those of the real pipeline.
     from imubus_calibrate import offline
     from imubus_calibrate.profiles import profiles
-    from imubus_calibrate.zero_rate import Stillness
+    from imubus_calibrate.stillness import StillLimits
 
     if not set(TRUTH_COLUMNS) <= set(header(path)):
         raise RecordingError(f"{path}: a raw recording without ground truth (columns {','.join(TRUTH_COLUMNS)})")
-    still = Stillness(window_s=zero_rate_s, timeout_s=math.inf) if zero_rate_s > 0 else None
+    still = StillLimits(window_s=zero_rate_s) if zero_rate_s > 0 else None
     t, counts = offline.read_raw(str(path), profiles[RAW_PROFILE])
     try:
         cal, summary = offline.calibrate_counts(t, counts, profiles[RAW_PROFILE], still)

@@ -2,6 +2,7 @@
 
 import argparse
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 from imubus_contract.csvio import CsvError
@@ -11,8 +12,10 @@ from . import offline, service
 from .bias import BiasParams
 from .calibration import Calibration, default_dir
 from .convert import Conversion
+from .options import add_still_arguments, positive, still_limits
 from .profiles import add_profile_arguments, profile_from_args
-from .zero_rate import Stillness
+from .stillness import StillLimits
+from .zero_rate import TIMEOUT_S
 
 DESCRIPTION = (
     "Convert raw ADC counts into SI units (m/s², rad/s) with a board profile (the seed's formulas 2 and 3 for "
@@ -22,16 +25,6 @@ DESCRIPTION = (
     "JSON) and imu/<device>/calibration/zero_rate (start a new zero-rate measurement). Offline: with --input, "
     "converts a CSV file and opens no Zenoh session. Guided calibrations: `imubus-calibrate accel-6pos --help` "
     "and `imubus-calibrate axis-map --help`.")
-
-
-def _positive(value: str) -> float:
-    try:
-        x = float(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{value!r} is not a number") from None
-    if not x > 0 or x == float("inf"):
-        raise argparse.ArgumentTypeError(f"{value!r} must be a positive number")
-    return x
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -46,17 +39,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="where each new zero-rate measurement is saved as a calibration file "
                         "<device>-<id>.toml, merged with --calibration (env IMUBUS_CALIBRATION_DIR, "
                         "else ./calibrations)")
-    z = p.add_argument_group("gyro zero rate", "measurement of VzeroRate while the device is still, at start "
+    s = p.add_argument_group("rest", "when the device counts as at rest, for the zero-rate measurement, "
+                             "--measure-zero-rate and the guided calibrations alike: over a window of sensor time, "
+                             "the gyro and the accelerometer vary little and the accelerometer's direction does "
+                             "not turn (docs/calibration.md); a refusal names the motion")
+    add_still_arguments(s, StillLimits(), "length of the window of sensor time in which rest is judged, s: the "
+                        "zero rate is the mean over one window at rest", "--zero-rate-window")
+    z = p.add_argument_group("gyro zero rate", "measurement of VzeroRate while the device is at rest, at start "
                              "and whenever imu/<device>/calibration/zero_rate is queried")
-    z.add_argument("--zero-rate-window", type=_positive, default=Stillness.window_s, metavar="S",
-                   help="length of one still window to average, seconds of sensor time")
-    z.add_argument("--zero-rate-timeout", type=_positive, default=Stillness.timeout_s, metavar="S",
-                   help="give up after this much sensor time without a still window and keep the "
+    z.add_argument("--zero-rate-timeout", type=positive, default=TIMEOUT_S, metavar="S",
+                   help="give up after this much sensor time without a window at rest and keep the "
                         "profile's values (samples stay flagged zero_rate_uncalibrated)")
-    z.add_argument("--still-gyro-std", type=_positive, default=Stillness.gyro_std_dps, metavar="DPS",
-                   help="still if each gyro channel's standard deviation is below this, deg/s")
-    z.add_argument("--still-acc-tol", type=_positive, default=Stillness.acc_tol_g, metavar="G",
-                   help="still if every |acc| is within 1 g ± this, g")
     z.add_argument("--skip-zero-rate", action="store_true",
                    help="do not measure at start; use the gyro zero of --calibration, else the profile's "
                         "datasheet VzeroRate (samples flagged zero_rate_uncalibrated, calibration_id 0)")
@@ -73,9 +66,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "AdcRx,AdcRy,AdcRz,AdcGyroXZ,AdcGyroYZ; extra columns are ignored")
     o.add_argument("--output", metavar="CAL.csv",
                    help="CSV to write: t,ax,ay,az,gx,gy,gz (s, m/s², rad/s, sensor frame)")
-    o.add_argument("--measure-zero-rate", type=_positive, metavar="SECONDS",
+    o.add_argument("--measure-zero-rate", type=positive, metavar="SECONDS",
                    help="measure the gyro zero rate from the first SECONDS of the input, which must be "
-                        "still (--still-gyro-std, --still-acc-tol); without it the profile's datasheet "
+                        "at rest (the rest options, with this window); without it the profile's datasheet "
                         "values are used")
     return p
 
@@ -102,16 +95,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.input is None:
         if args.output is not None or args.measure_zero_rate is not None:
             parser.error("--output and --measure-zero-rate need --input")
-        still = Stillness(window_s=args.zero_rate_window, timeout_s=args.zero_rate_timeout,
-                          gyro_std_dps=args.still_gyro_std, acc_tol_g=args.still_acc_tol)
         bias = BiasParams() if args.bias_tracking == "on" else None
-        return service.run(args, profile, still, calibration, save_dir=args.save_dir, bias=bias)
+        return service.run(args, profile, still_limits(args), calibration, save_dir=args.save_dir, bias=bias)
     if args.output is None:
         parser.error("--input needs --output")
     still = None
     if args.measure_zero_rate is not None:
-        still = Stillness(window_s=args.measure_zero_rate, timeout_s=float("inf"),
-                          gyro_std_dps=args.still_gyro_std, acc_tol_g=args.still_acc_tol)
+        still = replace(still_limits(args), window_s=args.measure_zero_rate)
     try:
         summary = offline.calibrate_file(args.input, args.output, profile, still, calibration)
     except (CsvError, offline.OfflineError) as e:

@@ -7,7 +7,8 @@ from imubus_contract.csvio import CsvError, check_time, read_columns, write_colu
 from .calibration import Calibration
 from .convert import Conversion, finite_rows
 from .profiles import Profile
-from .zero_rate import Stillness, assess, window_end
+from .stillness import StillLimits, window_end
+from .zero_rate import measure
 
 OUTPUT_COLUMNS = ("t", "ax", "ay", "az", "gx", "gy", "gz")
 INT32 = (-2**31, 2**31 - 1)  # the RAW message's counts are int32
@@ -41,24 +42,24 @@ def read_raw(path: str, profile: Profile) -> tuple[np.ndarray, np.ndarray]:
     return t, counts
 
 
-def measure_zero_rate(t: np.ndarray, counts: np.ndarray, conversion: Conversion, still: Stillness) -> Calibration:
-    """A zero-rate calibration measured over the first still.window_s seconds, which must be still."""
+def measure_zero_rate(t: np.ndarray, counts: np.ndarray, conversion: Conversion, still: StillLimits) -> Calibration:
+    """A zero-rate calibration measured over the first still.window_s seconds, which must be at rest."""
     j = window_end(t, still.window_s)
     if j is None:
         raise OfflineError(f"the recording lasts {t[-1] - t[0]:.3f} s, shorter than the "
                            f"{still.window_s:g} s asked for by --measure-zero-rate")
-    verdict = assess(t[:j + 1], counts[:j + 1], conversion, still)
+    verdict = measure(t[:j + 1], counts[:j + 1], conversion, still)
     if not verdict.still:
         raise OfflineError(f"cannot measure the gyro zero rate: the device moves in the first "
                            f"{still.window_s:g} s ({verdict.reason})")
-    zero = conversion.gyro_raw(counts[:j + 1]).mean(axis=0)
+    zero = np.array(verdict.stats.zero)
     base = conversion.calibration
     measured = Calibration.new(conversion.profile.name, base.device if base else "offline", ["zero-rate"],
                                gyro_zero=zero, gyro_slots=conversion.profile.gyro_slots)
     return base.merged(measured) if base else measured
 
 
-def calibrate_counts(t: np.ndarray, counts: np.ndarray, profile: Profile, still: Stillness | None = None,
+def calibrate_counts(t: np.ndarray, counts: np.ndarray, profile: Profile, still: StillLimits | None = None,
                      calibration: Calibration | None = None) -> tuple[np.ndarray, str]:
     """CALIBRATED records (flags included) for raw counts at times t (s), and a one-line summary;
     measures the zero rate first if `still` is given. Raises OfflineError with a clear message."""
@@ -89,7 +90,7 @@ def calibrate_counts(t: np.ndarray, counts: np.ndarray, profile: Profile, still:
                  f"gyro zero rate {zero} ({source}); {saturated} saturated")
 
 
-def calibrate_file(src: str, dst: str, profile: Profile, still: Stillness | None = None,
+def calibrate_file(src: str, dst: str, profile: Profile, still: StillLimits | None = None,
                    calibration: Calibration | None = None) -> str:
     """Calibrate the raw CSV `src` into `dst` (calibrate_counts); returns a one-line summary.
 

@@ -14,7 +14,8 @@ from .bias import BiasParams, BiasTracker
 from .calibration import Calibration, default_path
 from .convert import Conversion, finite_rows
 from .profiles import Profile
-from .zero_rate import Stillness, Verdict, ZeroRateMeter, channel_labels
+from .stillness import StillLimits
+from .zero_rate import TIMEOUT_S, Verdict, ZeroRateMeter, channel_labels
 
 
 def format_zero(value: float, profile: Profile) -> str:
@@ -23,14 +24,14 @@ def format_zero(value: float, profile: Profile) -> str:
 
 
 def describe_zero_rate(verdict: Verdict, datasheet: Profile) -> str:
-    """'XZ 1.2451 V (+4.6 counts vs datasheet), YZ ...' plus the window's stillness figures."""
+    """'XZ 1.2451 V (+4.6 counts vs datasheet), YZ ...' plus the window's rest figures."""
     s = verdict.stats
     channels = ", ".join(
         f"{ch} {format_zero(v, datasheet)} ({(v - v0) * datasheet.counts_per_raw_unit:+.1f} counts vs datasheet)"
         for ch, v, v0 in zip(channel_labels(datasheet), s.zero, datasheet.gyro_zero))
     stds = "/".join(f"{x:.3g}" for x in s.gyro_std_dps)
-    return (f"{channels}; gyro std {stds} deg/s, |acc| {s.acc_norm_min_g:.3f}..{s.acc_norm_max_g:.3f} g over "
-            f"{s.duration_s:.3f} s ({s.n} samples)")
+    return (f"{channels}; gyro std {stds} deg/s, acc direction turned {s.turn_deg:.2f} deg, "
+            f"|acc| {s.acc_norm_min_g:.3f}..{s.acc_norm_max_g:.3f} g over {s.duration_s:.3f} s ({s.n} samples)")
 
 
 def _dps(values) -> str:
@@ -45,11 +46,13 @@ class LiveCalibration:
     zero), saved in save_dir, whose bus_id goes on the following samples.
     """
 
-    def __init__(self, svc: Service, profile: Profile, still: Stillness, calibration: Calibration | None = None,
-                 measure: bool = True, save_dir: Path | None = None, bias: BiasParams | None = BiasParams()):
+    def __init__(self, svc: Service, profile: Profile, still: StillLimits, calibration: Calibration | None = None,
+                 measure: bool = True, save_dir: Path | None = None, bias: BiasParams | None = BiasParams(),
+                 timeout_s: float = TIMEOUT_S):
         self.svc = svc
         self.datasheet = profile
-        self.still = still
+        self.still = still  # what counts as at rest for the zero rate
+        self.timeout_s = timeout_s
         self.save_dir = save_dir
         self.calibration = calibration
         self.calibration_file: str | None = None
@@ -113,10 +116,10 @@ class LiveCalibration:
         return {"state": self.zero_rate_state, "window_s": self.still.window_s, "elapsed_s": round(elapsed, 3)}
 
     def _start_measurement(self, why: str) -> None:
-        self.meter = ZeroRateMeter(self.conversion, self.still)
+        self.meter = ZeroRateMeter(self.conversion, self.still, self.timeout_s)
         self.zero_rate_state = "measuring"
         self.svc.log.info("measuring gyro zero rate (%s): hold the device still (%g s window, %g s timeout)",
-                          why, self.still.window_s, self.still.timeout_s)
+                          why, self.still.window_s, self.timeout_s)
         if self.tracker is not None:
             self.svc.log.info("bias tracking paused while the zero rate is measured (bias held at %s)",
                               _dps(self.tracker.bias_dps))
@@ -251,12 +254,12 @@ def _reply_json(query: zenoh.Query, key: str, body: dict) -> None:
     query.reply(key, json.dumps(body), encoding=zenoh.Encoding.APPLICATION_JSON)
 
 
-def run(args: argparse.Namespace, profile: Profile, still: Stillness, calibration: Calibration | None = None,
+def run(args: argparse.Namespace, profile: Profile, still: StillLimits, calibration: Calibration | None = None,
         save_dir: Path | None = None, bias: BiasParams | None = BiasParams()) -> int:
     """Run the live service until SIGINT/SIGTERM or --duration; returns the exit code."""
     with Service("calibrate", args) as svc:
         cal = LiveCalibration(svc, profile, still, calibration, measure=not args.skip_zero_rate,
-                              save_dir=save_dir, bias=bias)
+                              save_dir=save_dir, bias=bias, timeout_s=args.zero_rate_timeout)
         pub = svc.session.declare_publisher(keys.calibrated(svc.device),
                                             congestion_control=zenoh.CongestionControl.BLOCK)
         cal_key, zero_key = keys.calibration(svc.device), keys.calibration_zero_rate(svc.device)

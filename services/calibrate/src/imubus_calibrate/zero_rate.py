@@ -1,4 +1,4 @@
-"""Gyro zero-rate (VzeroRate) measurement: wait for a still window, then average each gyro channel."""
+"""Gyro zero-rate (VzeroRate) measurement: wait for a window at rest (stillness.assess), then average each channel."""
 
 from dataclasses import dataclass
 
@@ -6,27 +6,10 @@ import numpy as np
 
 from .convert import Conversion
 from .profiles import Profile
+from .stillness import StillLimits, Window, WindowSplitter, assess
 
 CHANNELS = ("XZ", "YZ")  # the seed's 2-axis gyro channels
-_EPS = 1e-9  # relative slack so that a window of exactly window_s counts as full
-
-
-@dataclass(frozen=True)
-class Stillness:
-    """What counts as still, and how long to wait for it (sensor time, s)."""
-
-    window_s: float = 1.0  # length of one measurement window
-    timeout_s: float = 30.0  # give up after this much sensor time without a still window
-    # Each gyro channel's std must be below this, deg/s: about 1.2 counts of the 10-bit Acc_Gyro board,
-    # above its quantisation and noise at rest, far below any deliberate motion.
-    gyro_std_dps: float = 2.0
-    acc_tol_g: float = 0.1  # every |acc| must be within 1 g ± this, g
-
-    def __post_init__(self):
-        for name in ("window_s", "gyro_std_dps", "acc_tol_g", "timeout_s"):
-            value = getattr(self, name)
-            if not value > 0 or (name != "timeout_s" and not np.isfinite(value)):  # timeout may be inf
-                raise ValueError(f"{name} must be a positive number, got {value}")
+TIMEOUT_S = 30.0  # give up after this much sensor time without a window at rest
 
 
 @dataclass(frozen=True)
@@ -40,6 +23,7 @@ class WindowStats:
     gyro_std_dps: tuple[float, ...]  # std of each gyro channel, deg/s
     acc_norm_min_g: float  # smallest |acc|, g
     acc_norm_max_g: float  # largest |acc|, g
+    turn_deg: float  # how far the acc direction turned over the window, deg
 
     @property
     def zero_v(self) -> tuple[float, ...]:
@@ -54,16 +38,12 @@ class WindowStats:
 
 @dataclass(frozen=True)
 class Verdict:
-    """Whether one window was still; if not, which tests failed and by how much."""
+    """Whether one window was at rest; if not, which tests failed and the motion they show."""
 
     still: bool
     stats: WindowStats
-    reasons: tuple[str, ...] = ()  # one line per failed test, e.g. 'gyro XZ std 12.3 deg/s > 1.0'
-
-    @property
-    def reason(self) -> str:
-        """The failed tests joined into one line ('' when still)."""
-        return "; ".join(self.reasons)
+    reasons: tuple[str, ...] = ()  # one per failed test, e.g. 'gyro XZ std 12.3 deg/s > 1.0'
+    reason: str = ""  # one line naming the motion, e.g. '...: the device is rotating' ('' when still)
 
 
 def channel_labels(profile: Profile) -> tuple[str, ...]:
@@ -76,54 +56,55 @@ def as_conversion(source: Profile | Conversion) -> Conversion:
     return source if isinstance(source, Conversion) else Conversion(source)
 
 
-def window_end(t_s: np.ndarray, window_s: float) -> int | None:
-    """Index of the last sample of the first full window starting at t_s[0], or None if none yet.
+def rest_inputs(counts: np.ndarray, conversion: Conversion) -> tuple[np.ndarray, np.ndarray]:
+    """What the rest test sees of counts (n, 6): acc (n, 3) g, and each gyro reading in deg/s with its zero left in.
 
-    n samples cover n sample periods, so a window is full once (t[j] - t[0]) * (j+1)/j >= window_s.
+    The zero is what is being measured, so the gyro is the raw reading over |sensitivity|: its
+    std is the rate's, and its mean times |sensitivity| is the zero level.
     """
-    t = np.asarray(t_s, dtype=float)
-    if len(t) < 2:
-        return None
-    j = np.arange(1, len(t))
-    full = (t[1:] - t[0]) * (j + 1) / j >= window_s * (1 - _EPS)
-    return int(np.argmax(full)) + 1 if full.any() else None
+    return conversion.acc_g(counts), conversion.gyro_raw(counts) / _per_dps(conversion)
 
 
-def assess(t_s: np.ndarray, counts: np.ndarray, source: Profile | Conversion, still: Stillness) -> Verdict:
-    """Apply the stillness tests to one window of raw counts (n, 6) at sensor times t_s (n,)."""
+def _per_dps(conversion: Conversion) -> np.ndarray:
+    return np.abs(np.array(conversion.profile.gyro_per_dps))
+
+
+def verdict_of(window: Window, conversion: Conversion) -> Verdict:
+    """The zero-rate verdict of a window of rest_inputs: the rest test and the mean raw level of each channel."""
+    zero = window.gyro_dps.mean(axis=0) * _per_dps(conversion)
+    stats = WindowStats(n=window.n, t_start_s=float(window.t[0]), t_end_s=float(window.t[-1]),
+                        zero=tuple(float(v) for v in zero), gyro_std_dps=window.gyro_std_dps,
+                        acc_norm_min_g=window.acc_norm_g[0], acc_norm_max_g=window.acc_norm_g[1],
+                        turn_deg=window.turn_deg)
+    return Verdict(still=window.still, stats=stats, reasons=window.reasons, reason=window.reason)
+
+
+def measure(t_s: np.ndarray, counts: np.ndarray, source: Profile | Conversion, limits: StillLimits) -> Verdict:
+    """The zero-rate verdict of one window of raw counts (n, 6) at sensor times t_s (n,)."""
     conversion = as_conversion(source)
-    gyro_raw = conversion.gyro_raw(counts)
-    std_dps = gyro_raw.std(axis=0) / np.abs(np.array(conversion.profile.gyro_per_dps))
-    norms = np.linalg.norm(conversion.acc_g(counts), axis=1)
-    stats = WindowStats(
-        n=len(t_s), t_start_s=float(t_s[0]), t_end_s=float(t_s[-1]),
-        zero=tuple(float(v) for v in gyro_raw.mean(axis=0)),
-        gyro_std_dps=tuple(float(s) for s in std_dps),
-        acc_norm_min_g=float(norms.min()), acc_norm_max_g=float(norms.max()))
-    reasons = [f"gyro {ch} std {s:.3g} deg/s > {still.gyro_std_dps:g}"
-               for ch, s in zip(channel_labels(conversion.profile), std_dps) if not s < still.gyro_std_dps]
-    worst = max((stats.acc_norm_min_g, stats.acc_norm_max_g), key=lambda g: abs(g - 1))
-    if not abs(worst - 1) <= still.acc_tol_g:
-        reasons.append(f"|acc| {worst:.3f} g outside 1 ± {still.acc_tol_g:g} g")
-    return Verdict(still=not reasons, stats=stats, reasons=tuple(reasons))
+    acc_g, gyro = rest_inputs(counts, conversion)
+    return verdict_of(assess(t_s, acc_g, gyro, limits, channel_labels(conversion.profile)), conversion)
 
 
 class ZeroRateMeter:
-    """Feed raw counts with sensor time; measures each gyro channel's zero level from the first still window.
+    """Feed raw counts with sensor time; measures each gyro channel's zero level from the first window at rest.
 
-    state is 'measuring' until a window passes the stillness tests ('calibrated', result holds
-    that window's verdict) or timeout_s of sensor time pass without one ('timed_out').
+    state is 'measuring' until a window passes the rest test ('calibrated', result holds that
+    window's verdict) or timeout_s of sensor time pass without one ('timed_out').
     Windows do not overlap: a moving window is discarded and the next one tried.
     """
 
-    def __init__(self, source: Profile | Conversion, still: Stillness = Stillness()):
+    def __init__(self, source: Profile | Conversion, limits: StillLimits = StillLimits(),
+                 timeout_s: float = TIMEOUT_S):
+        if not timeout_s > 0:
+            raise ValueError(f"timeout_s must be a positive number, got {timeout_s!r}")
         self.conversion = as_conversion(source)
-        self.still = still
+        self.limits = limits
+        self.timeout_s = timeout_s
         self.state = "measuring"
         self.result: Verdict | None = None
         self.last: Verdict | None = None  # the latest window assessed
-        self._t = np.empty(0)  # the window being filled
-        self._counts = np.empty((0, 6), dtype=np.int64)
+        self._splitter = WindowSplitter(limits, names=channel_labels(self.conversion.profile))
         self._t_last: float | None = None
         self._elapsed_s = 0.0  # sensor time seen so far, counting only forward steps
 
@@ -145,36 +126,28 @@ class ZeroRateMeter:
     def timeout_message(self) -> str:
         """Why the measurement gave up (meaningful once timed out)."""
         last = f" (last window: {self.last.reason})" if self.last else ""
-        return (f"no still window of {self.still.window_s:g} s in {self.still.timeout_s:g} s "
+        return (f"no still window of {self.limits.window_s:g} s in {self.timeout_s:g} s "
                 f"of sensor time{last}")
 
     def feed(self, t_s: np.ndarray, counts: np.ndarray) -> list[Verdict]:
         """Add samples (sensor time s (n,), counts (n, 6)); returns the verdicts of windows closed."""
         if self.state != "measuring" or len(t_s) == 0:
             return []
-        t_new = np.asarray(t_s, dtype=float)
-        steps = np.diff(t_new, prepend=t_new[0] if self._t_last is None else self._t_last)
-        self._elapsed_s += float(np.clip(steps, 0, None).sum())
-        self._t_last = float(t_new[-1])
-        t = np.concatenate([self._t, t_new])
-        c = np.concatenate([self._counts, np.asarray(counts, dtype=np.int64).reshape(-1, 6)])
-        # A step back in sensor time (device reset) restarts the window there.
-        back = np.flatnonzero(steps <= 0)
-        if back.size:
-            cut = len(self._t) + back[-1]
-            t, c = t[cut:], c[cut:]
-        deadline_t = t[-1] - (self._elapsed_s - self.still.timeout_s)  # sensor time of the timeout
+        t = np.asarray(t_s, dtype=float)
+        steps = np.diff(t, prepend=t[0] if self._t_last is None else self._t_last)
+        elapsed = self._elapsed_s + np.cumsum(np.clip(steps, 0, None))
+        self._elapsed_s, self._t_last = float(elapsed[-1]), float(t[-1])
+        # Samples after the timeout are not looked at: the measurement has ended there.
+        n = int(np.searchsorted(elapsed, self.timeout_s + 1e-9, side="right"))
+        acc_g, gyro = rest_inputs(np.asarray(counts).reshape(-1, 6)[:n], self.conversion)
         verdicts = []
-        while (j := window_end(t, self.still.window_s)) is not None and t[j] <= deadline_t + 1e-9:
-            verdict = assess(t[:j + 1], c[:j + 1], self.conversion, self.still)
+        for window in self._splitter.feed(t[:n], acc_g, gyro):
+            verdict = verdict_of(window, self.conversion)
             verdicts.append(verdict)
             self.last = verdict
-            t, c = t[j + 1:], c[j + 1:]
             if verdict.still:
                 self.state, self.result = "calibrated", verdict
-                t, c = t[:0], c[:0]
                 break
-        if self.state == "measuring" and self._elapsed_s >= self.still.timeout_s:
+        if self.state == "measuring" and self._elapsed_s >= self.timeout_s:
             self.state = "timed_out"
-        self._t, self._counts = t, c
         return verdicts
