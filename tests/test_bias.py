@@ -76,15 +76,15 @@ def test_the_result_does_not_depend_on_batching():
 @pytest.mark.parametrize("axis", [0, 1])
 @pytest.mark.parametrize("rotation_dps", [1.0, 1.5, 2.0])
 def test_a_slow_rotation_is_not_taken_for_bias(rotation_dps, axis):
-    # Below the 3 deg/s gyro threshold, so FusionOffset alone would learn it; the accelerometer's
-    # direction moves 0.5 deg within 0.5 s, long before an increment is confirmed (1 s).
+    # Below the 3 deg/s gyro threshold, so FusionOffset alone would learn it; the rest window sees
+    # the accelerometer's direction turn 0.5 deg within about 0.5 s, before an increment is confirmed (1 s).
     tracker = converged()
     before = tracker.bias_dps
     _, history = feed(tracker, *samples(30.0, rotation_dps=rotation_dps, axis=axis, t0=30.0, seed=1))
     moved = np.abs(history - before).max()
     assert moved < 0.01, moved  # stated bound: 0.01 deg/s for 1-2 deg/s rotations
-    assert tracker.state in ("moving", "settling")
-    assert tracker.reason.startswith("acc direction moved") or tracker.state == "settling"
+    assert tracker.state == "moving"
+    assert tracker.reason.startswith("acc direction turned ") and tracker.reason.endswith(": the device is rotating")
 
 
 def test_a_rotation_at_rest_then_rest_again_tracks_again():
@@ -102,7 +102,8 @@ def test_linear_acceleration_is_not_rest():
     acc *= 1.2  # |acc| 1.2 g: the device is being accelerated
     _, history = feed(tracker, t, gyro, acc)
     assert np.all(history == 0.0) and tracker.state == "moving"
-    assert tracker.reason.startswith("|acc| 1.") and tracker.reason.endswith(" g outside 1 ± 0.1 g")
+    assert tracker.reason.startswith("|acc| 1.")
+    assert tracker.reason.endswith(" g outside 1 ± 0.1 g: the device is accelerating")
 
 
 def test_a_fast_rotation_is_not_rest():

@@ -40,11 +40,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "<device>-<id>.toml, merged with --calibration (env IMUBUS_CALIBRATION_DIR, "
                         "else ./calibrations)")
     s = p.add_argument_group("rest", "when the device counts as at rest, for the zero-rate measurement, "
-                             "--measure-zero-rate and the guided calibrations alike: over a window of sensor time, "
+                             "--measure-zero-rate and the bias tracking alike: over a window of sensor time, "
                              "the gyro and the accelerometer vary little and the accelerometer's direction does "
                              "not turn (docs/calibration.md); a refusal names the motion")
     add_still_arguments(s, StillLimits(), "length of the window of sensor time in which rest is judged, s: the "
-                        "zero rate is the mean over one window at rest", "--zero-rate-window")
+                        "zero rate is the mean over one window at rest, and the bias tracking judges the last "
+                        "window before each sample", "--zero-rate-window")
     z = p.add_argument_group("gyro zero rate", "measurement of VzeroRate while the device is at rest, at start "
                              "and whenever imu/<device>/calibration/zero_rate is queried")
     z.add_argument("--zero-rate-timeout", type=positive, default=TIMEOUT_S, metavar="S",
@@ -55,11 +56,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "datasheet VzeroRate (samples flagged zero_rate_uncalibrated, calibration_id 0)")
     b = p.add_argument_group("gyro bias", "online tracking of the gyro bias while the device rests")
     b.add_argument("--bias-tracking", choices=("on", "off"), default="on",
-                   help=f"follow the gyro bias whenever every gyro axis stays below "
-                        f"{BiasParams.threshold_dps:g} deg/s for {BiasParams.rest_s:g} s with the accelerometer "
-                        f"steady (direction within {BiasParams.max_tilt_deg:g} deg, |acc| within "
-                        f"{BiasParams.acc_tol_g:g} g of 1 g), with a {BiasParams.cutoff_hz:g} Hz corner; "
-                        f"|bias| is limited to {BiasParams.max_bias_dps:g} deg/s; the published gyro has it removed")
+                   help=f"follow the gyro bias whenever the device has been at rest (the rest options) with "
+                        f"every gyro axis below {BiasParams.threshold_dps:g} deg/s for {BiasParams.rest_s:g} s, "
+                        f"with a {BiasParams.cutoff_hz:g} Hz corner; |bias| is limited to "
+                        f"{BiasParams.max_bias_dps:g} deg/s; the published gyro has it removed")
     o = p.add_argument_group("offline", "convert a file instead of serving the bus (no Zenoh session)")
     o.add_argument("--input", metavar="RAW.csv",
                    help="CSV of raw counts: columns t (s) and the profile's channels, for acc_gyro "

@@ -1,15 +1,17 @@
-"""Online gyro-bias tracking at rest: x-io Fusion's FusionOffset, guarded by the accelerometer.
+"""Online gyro-bias tracking at rest: x-io Fusion's FusionOffset, guarded by the shared rest test.
 
 FusionOffset: once every gyro axis (after the bias) has stayed below a threshold for a while,
 bias <- bias + k·(gyro - bias) with k = 2π·f_c·dt, a first-order low-pass of corner f_c.
 The threshold is applied to the gyro low-passed over smoothing_s, so that the noise and the
 quantisation of a coarse ADC (1.6 deg/s a count on the seed's board) do not keep restarting the
-rest timer. A gyro threshold alone takes a slow rotation (a few deg/s) for bias, so rest also
-requires the accelerometer to agree: |acc| near 1 g, and its (smoothed) direction within max_tilt_deg of
-where it was at most rest_s earlier. An increment is applied only once confirm_s more rest has
-followed it, so the first moments of a motion, before the accelerometer has seen it, are
-discarded rather than learnt. |bias| is clamped at max_bias_dps, where tracking stops: a zero
-rate that far off needs a new zero-rate measurement, not a slow correction.
+rest timer. A gyro threshold alone takes a slow rotation (a few deg/s) for bias, so the device
+must also be at rest by the one definition of stillness.py (gyro and accelerometer steady, the
+accelerometer's direction not turning, |acc| near 1 g), applied to the last window of samples
+(stillness.RestWatch). Rest is counted from the start of that window, or from the last sample
+seen moving if later. An increment is applied only once confirm_s more rest has followed it, so
+the first moments of a motion, before the window has seen it, are discarded rather than learnt.
+|bias| is clamped at max_bias_dps, where tracking stops: a zero rate that far off needs a new
+zero-rate measurement, not a slow correction.
 
 A rotation about the vertical does not move the accelerometer's direction, so it cannot be told
 from a bias on that axis; it is bounded by the gyro threshold and the clamp only.
@@ -21,6 +23,8 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from .stillness import RestWatch, StillLimits, Window
+
 DEG = math.pi / 180.0  # rad per degree
 STANDARD_GRAVITY = 9.80665  # m/s² per g
 STATES = ("moving", "settling", "tracking", "clamped")
@@ -28,14 +32,12 @@ STATES = ("moving", "settling", "tracking", "clamped")
 
 @dataclass(frozen=True)
 class BiasParams:
-    """When the device counts as at rest, and how fast the bias follows (sensor time, s)."""
+    """How the bias follows the gyro while at rest (sensor time, s); what rest is comes from StillLimits."""
 
     threshold_dps: float = 3.0  # every gyro axis (smoothed, bias removed) below this, deg/s (FusionOffset's 3)
-    rest_s: float = 3.0  # ...for this long before the bias adapts, s
+    rest_s: float = 3.0  # ...and at rest for this long before the bias adapts, s
     cutoff_hz: float = 0.02  # corner frequency of the adaptation (FusionOffset's 0.02 Hz: τ ≈ 8 s)
-    max_tilt_deg: float = 0.5  # the smoothed acc direction moves less than this over rest_s, deg
-    acc_tol_g: float = 0.1  # every |acc| within 1 g ± this, g
-    smoothing_s: float = 0.25  # time constant of the low-pass on gyro and acc before the rest tests, s
+    smoothing_s: float = 0.25  # time constant of the low-pass on the gyro before the threshold, s
     confirm_s: float = 1.0  # an increment is applied only after this much further rest, s
     max_bias_dps: float = 5.0  # |bias| is clamped here and tracking stops, deg/s
     max_dt_s: float = 0.5  # a longer step in sensor time (a gap, a reset) restarts the rest timer, s
@@ -51,14 +53,18 @@ class BiasTracker:
     """Feed calibrated batches (t s, gyro rad/s, acc m/s²); returns the gyro with the bias removed.
 
     axes says which gyro axes exist (a 2-axis board: x and y); the others are passed through
-    and keep a zero bias. state is one of STATES; reason says why the device is not at rest.
+    and keep a zero bias. limits says what counts as at rest (the zero-rate measurement's).
+    state is one of STATES; reason says why the device is not at rest.
     """
 
-    def __init__(self, axes=(True, True, True), params: BiasParams = BiasParams(), bias_rad_s=None):
+    def __init__(self, axes=(True, True, True), params: BiasParams = BiasParams(), bias_rad_s=None,
+                 limits: StillLimits = StillLimits()):
         self.axes = tuple(bool(a) for a in axes)
         if len(self.axes) != 3 or not any(self.axes):
             raise ValueError(f"bias tracking: axes must name 3 flags with at least one set, got {axes!r}")
         self.params = params
+        self.limits = limits
+        self._watch = RestWatch(limits, names=[a for a, on in zip("xyz", self.axes) if on])
         self.reset(bias_rad_s)
 
     def reset(self, bias_rad_s=None) -> None:
@@ -73,9 +79,10 @@ class BiasTracker:
         self.updates = 0  # increments applied since the reset
         self._t = None  # sensor time of the previous sample, s
         self._lp_gyro = None  # low-passed gyro, rad/s
-        self._lp = None  # low-passed acc, m/s²
-        self._anchor = None  # unit direction of _lp at _anchor_t
-        self._anchor_t = 0.0
+        self._watch.restart()
+        self._window: Window | None = None  # the rest test in force: the last window assessed
+        self._rest_since = None  # sensor time from which the device has been at rest, s
+        self._moved_t = -math.inf  # sensor time of the last sample seen moving, s
         self._pending = deque()  # (t, increment) waiting for confirm_s more rest
 
     @property
@@ -101,45 +108,44 @@ class BiasTracker:
             raise ValueError(f"bias tracking: {len(t)} times, {len(gyro)} gyro and {len(acc)} acc samples")
         used = np.zeros((len(t), 3))
         finite = (np.isfinite(t) & np.isfinite(gyro).all(axis=1) & np.isfinite(acc).all(axis=1)).tolist()
-        norm_g = (np.linalg.norm(acc, axis=1) / STANDARD_GRAVITY).tolist()
+        acc_g = (acc / STANDARD_GRAVITY).tolist()
+        gyro_dps = (gyro[:, list(self.axes)] / DEG).tolist()  # the rest test sees the axes that exist
         # Python scalars in the loop: the state machine is sequential, and per-sample numpy
         # indexing would cost more than the arithmetic.
-        for i, (ti, g, a, ok, ng) in enumerate(zip(t.tolist(), gyro.tolist(), acc.tolist(), finite, norm_g)):
+        for i, (ti, g, a, d, ok) in enumerate(zip(t.tolist(), gyro.tolist(), acc_g, gyro_dps, finite)):
             used[i] = self._bias
             if ok:
-                self._step(ti, g, a, ng)
+                self._step(ti, g, a, d)
             else:
-                self._not_at_rest("a non-finite sample")
+                self._restart("a non-finite sample")
         return gyro - used
 
     # -- one sample ---------------------------------------------------------------------------------
-    def _step(self, t: float, gyro, acc, norm_g: float) -> None:
+    def _step(self, t: float, gyro, acc_g, gyro_dps) -> None:
         p = self.params
         dt = None if self._t is None else t - self._t
         self._t = t
         if dt is None or not 0.0 < dt <= p.max_dt_s:
-            self._lp, self._lp_gyro = list(acc), list(gyro)
-            self._not_at_rest("start" if dt is None else f"a time step of {dt:.3g} s")
+            self._restart("start" if dt is None else f"a time step of {dt:.3g} s", t)
+            self._watch.push(t, acc_g, gyro_dps)  # the first sample of the next window
+            self._lp_gyro = list(gyro)
             return
+        window = self._watch.push(t, acc_g, gyro_dps)
+        if window is not None:
+            self._window = window
         alpha = dt / (p.smoothing_s + dt)
-        lp = self._lp = [l + alpha * (a - l) for l, a in zip(self._lp, acc)]
         self._lp_gyro = [l + alpha * (g - l) for l, g in zip(self._lp_gyro, gyro)]
         for axis, g, b, on in zip("xyz", self._lp_gyro, self._bias, self.axes):
             if on and not abs(g - b) < p.threshold_dps * DEG:
-                return self._not_at_rest(f"gyro {axis} {(g - b) / DEG:+.2f} deg/s beyond ±{p.threshold_dps:g}")
-        if not abs(norm_g - 1.0) <= p.acc_tol_g:
-            return self._not_at_rest(f"|acc| {norm_g:.3f} g outside 1 ± {p.acc_tol_g:g} g")
-        n = math.hypot(*lp)
-        up = [v / n for v in lp] if n > 0 else [0.0, 0.0, 1.0]
-        if self._anchor is None:
-            self._anchor, self._anchor_t = up, t
-        tilt = _angle_deg(up, self._anchor)
-        if tilt > p.max_tilt_deg:
-            return self._not_at_rest(f"acc direction moved {tilt:.2f} deg in {t - self._anchor_t:.2f} s "
-                                     f"(more than {p.max_tilt_deg:g})")
-        if t - self._anchor_t >= p.rest_s:
-            self._anchor, self._anchor_t = up, t  # the test always spans at most the last rest_s
-        self.rest_time_s += dt
+                return self._not_at_rest(f"gyro {axis} {(g - b) / DEG:+.2f} deg/s beyond ±{p.threshold_dps:g}: "
+                                         "the device is rotating", t)
+        if self._window is None:
+            return self._not_at_rest(f"less than {self.limits.window_s:g} s of samples to judge rest")
+        if not self._window.still:
+            return self._not_at_rest(self._window.reason, t)
+        if self._rest_since is None:
+            self._rest_since = max(self._window.t_start_s, self._moved_t)
+        self.rest_time_s = t - self._rest_since
         self.reason = ""
         if self.state == "clamped":
             return
@@ -160,18 +166,19 @@ class BiasTracker:
                 self._pending.clear()
                 return
 
-    def _not_at_rest(self, reason: str) -> None:
+    def _restart(self, reason: str, t: float | None = None) -> None:
+        """A gap, a step back or a bad sample: the rest window starts again after it."""
+        self._watch.restart()
+        self._window = None
+        self._not_at_rest(reason, t)
+
+    def _not_at_rest(self, reason: str, moved_t: float | None = None) -> None:
+        """Not at rest now (moved_t: the sensor time of a sample seen moving, else rest is just not known yet)."""
         self.reason = reason
         self.rest_time_s = 0.0
+        self._rest_since = None
         self._pending.clear()  # increments not yet confirmed may hold the start of this motion
-        self._anchor = None
+        if moved_t is not None:
+            self._moved_t = moved_t
         if self.state != "clamped":
             self.state = "moving"
-
-
-def _angle_deg(u, v) -> float:
-    """Angle between unit vectors u and v, deg (atan2 form: exact near 0)."""
-    cx = u[1] * v[2] - u[2] * v[1]
-    cy = u[2] * v[0] - u[0] * v[2]
-    cz = u[0] * v[1] - u[1] * v[0]
-    return math.degrees(math.atan2(math.hypot(cx, cy, cz), u[0] * v[0] + u[1] * v[1] + u[2] * v[2]))

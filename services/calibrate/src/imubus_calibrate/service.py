@@ -51,7 +51,7 @@ class LiveCalibration:
                  timeout_s: float = TIMEOUT_S):
         self.svc = svc
         self.datasheet = profile
-        self.still = still  # what counts as at rest for the zero rate
+        self.still = still  # what counts as at rest, for the zero rate and the bias tracking alike
         self.timeout_s = timeout_s
         self.save_dir = save_dir
         self.calibration = calibration
@@ -59,7 +59,7 @@ class LiveCalibration:
         self.conversion = Conversion(profile, calibration)  # ValueError if the calibration does not fit
         self.zero_rate_state = "skipped"  # measuring, calibrated, timed_out or skipped
         self.meter: ZeroRateMeter | None = None
-        self.tracker = (BiasTracker(axes=(True, True, self.conversion.has_z), params=bias)
+        self.tracker = (BiasTracker(axes=(True, True, self.conversion.has_z), params=bias, limits=still)
                         if bias is not None else None)
         self._bias_state = None
         self._lock = threading.Lock()
