@@ -14,7 +14,7 @@ $(STAMP): constraints.txt $(addsuffix /pyproject.toml,$(PACKAGES))
 	touch $@
 
 demo: $(STAMP)
-	$(BIN)/imubus up --source sim --algorithm starlino,starlino_plus,vqf --rrd imubus-demo.rrd
+	$(BIN)/imubus up --source sim --algorithm inertial,starlino,starlino_plus,vqf --rrd imubus-demo.rrd
 
 test: $(STAMP)
 	$(BIN)/python -m pytest

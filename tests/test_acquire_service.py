@@ -130,10 +130,13 @@ def test_record_csv_writes_counts_and_truth(tmp_path):
     ["--source", "serial"],
 ])
 def test_bad_options_are_refused(argv, capsys):
-    with pytest.raises(SystemExit) as exc:
-        main(argv)
-    assert exc.value.code == 2
-    assert "error" in capsys.readouterr().err
+    try:
+        code = main(argv)
+    except SystemExit as exc:  # refused by argparse itself
+        code = exc.code
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "error" in err and err.count("\n") == 1  # one line
 
 
 def test_record_csv_reports_an_unwritable_path(tmp_path):

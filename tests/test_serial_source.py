@@ -229,7 +229,7 @@ class Rig:
 
 CLEAN = {  # name: (vdev format, acquire --format and options, the format acquire must report)
     "acc_gyro": ("acc_gyro", ["--format", "acc_gyro"], "acc_gyro"),
-    "csv": ("csv", ["--format", "csv", "--columns", "ax,ay,az,gx,gy,t_us"], "csv"),
+    "csv": ("csv", ["--format", "csv"], "csv"),  # vdev writes acquire's default columns
     "frame": ("frame", ["--format", "auto"], "frame"),
     "mavlink": ("mavlink", ["--format", "auto"], "mavlink"),
 }
@@ -297,7 +297,8 @@ def test_every_format_reaches_the_bus_complete_and_in_time(rigs, name):
         acc = np.linalg.norm(records["counts"][:, :3], axis=1) * 1e-4
         assert np.all((acc > 0.5 * 9.81) & (acc < 3 * 9.81))
     else:
-        assert np.all(records["flags"] & GYRO_Z_ABSENT)
+        # csv: the default column map names gz (vdev writes 0 there), so only the profile can say it is absent.
+        assert np.all(records["flags"] & GYRO_Z_ABSENT) or name == "csv"
         sim = _sim_counts(int(20 * RATE))
         assert _position(sim, records["counts"][:, :5]) is not None, "counts differ from what the device sent"
     status = wait_until(lambda: rig.status(lambda s: s["counters"].get("samples_published", 0) >= len(records)),

@@ -155,3 +155,19 @@ def test_defaults_are_the_seeds():
     p = StarlinoParams()
     assert (p.w_gyro, p.rz_threshold, p.average_rate, p.max_dt) == (10.0, 0.1, False, 1.0)
     assert filters.get("starlino") is Starlino
+
+
+def test_a_reading_far_from_one_g_is_flagged_but_used_as_the_seed_does():
+    from imubus_contract.messages import ACC_DISTURBED
+
+    f = filters.create("starlino")
+    assert not f.update((0.0, 0.0, 0.0), (0.0, 0.0, 9.81), 0.0) & ACC_DISTURBED  # initialises at rest
+    assert not f.update((0.0, 0.0, 0.0), (0.0, 0.0, 9.81), 0.01) & ACC_DISTURBED
+    before = f.up
+    flags = f.update((0.0, 0.0, 0.0), (0.01, 0.01, 0.01), 0.01)  # free fall: the seed still takes its direction
+    assert flags & ACC_DISTURBED
+    w = f.params.w_gyro
+    expected = np.add(np.full(3, 1 / np.sqrt(3)), w * np.array(before)) / (1 + w)
+    np.testing.assert_allclose(f.up, expected / np.linalg.norm(expected), atol=1e-15)
+    assert f.update((0.0, 0.0, 0.0), (0.0, 0.0, 1.3 * 9.80665), 0.01) & ACC_DISTURBED
+    assert not f.update((0.0, 0.0, 0.0), (0.0, 0.0, 1.2 * 9.80665), 0.01) & ACC_DISTURBED

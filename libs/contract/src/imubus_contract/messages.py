@@ -24,6 +24,8 @@ ACC_IGNORED = 1 << 5  # attitude: the accelerometer did not correct this step
 GYRO_SKIPPED = 1 << 6  # attitude: the gyro propagation was skipped (e.g. |RzEst| < threshold)
 HAS_BIAS = 1 << 7  # attitude: the bias field holds an estimate
 INPUT_REJECTED = 1 << 8  # attitude: the input was unusable; the previous state was republished
+RESTART = 1 << 9  # a stream begins here: its publisher (or a stage before it) started; seq may start again
+ACC_DISTURBED = 1 << 10  # attitude: |acc| far from 1 g (linear acceleration, shock), used anyway: suspect
 
 FLAG_NAMES = {
     GYRO_Z_ABSENT: "gyro_z_absent",
@@ -35,6 +37,8 @@ FLAG_NAMES = {
     GYRO_SKIPPED: "gyro_skipped",
     HAS_BIAS: "has_bias",
     INPUT_REJECTED: "input_rejected",
+    RESTART: "restart",
+    ACC_DISTURBED: "acc_disturbed",
 }
 
 _HEADER = [

@@ -185,6 +185,13 @@ class Service:
             self._last_logged[reason] = now
             self.log.warning("dropped (%s, %d so far): %s", reason, self.counters[f"dropped_{reason}"], message)
 
+    def count_seen(self, seen) -> None:
+        """Count what an input's seq showed (a sequence.Seen): samples missing before it, and restarts."""
+        if seen.missing:
+            self.count("input_missing", seen.missing)
+        if seen.restarts:
+            self.count("input_restarts", seen.restarts)
+
     def observe_latency(self, t_host_ns: np.ndarray) -> None:
         """Record end-to-end latency (ms) from the samples' host receive times to now."""
         now = time.time_ns()

@@ -11,7 +11,7 @@ import time
 import zenoh
 
 from imubus_contract import codec, keys, stopping
-from imubus_contract.messages import Kind
+from imubus_contract.messages import RESTART, Kind
 from imubus_contract.service import Service, make_parser, positive_float, setup_logging
 
 from .board import BoardParams, misalignment_matrix
@@ -202,6 +202,7 @@ def publish_sim(svc: Service, sim: Simulator, batch: int, speed: float = 1.0) ->
     schedule = Schedule(batch / (sim.rate_hz * speed), time.monotonic())
     end = math.inf if svc.args.duration is None else schedule.start + svc.args.duration
     last_warning = -math.inf
+    first = True
     try:
         while schedule.due <= end:
             now = time.monotonic()
@@ -216,6 +217,10 @@ def publish_sim(svc: Service, sim: Simulator, batch: int, speed: float = 1.0) ->
                     svc.log.warning("%.1f ms behind schedule (%d times so far); catching up",
                                     schedule.late_s * 1e3, schedule.behind_episodes)
             raw, truth = sim.next_batch(batch, time.time_ns())
+            if first:
+                raw["flags"][0] |= RESTART  # the stream begins: downstream can tell a restart from a loss
+                truth["flags"][0] |= RESTART
+                first = False
             raw_pub.put(codec.encode(Kind.RAW, raw))
             truth_pub.put(codec.encode(Kind.TRUTH, truth))
             svc.count("samples_published", batch)
@@ -240,6 +245,7 @@ def publish_serial(svc: Service, source: SerialSource) -> None:
     for name, value in reported.items():
         svc.count(name, value)  # every counter shows from the first report, zeros too
     next_detail = 0.0
+    first = True
     try:
         while not svc.stop_event.is_set():
             now = time.monotonic()
@@ -247,6 +253,9 @@ def publish_serial(svc: Service, source: SerialSource) -> None:
                 break
             batch = source.read(svc.stop_event)
             if batch is not None and len(batch):
+                if first:
+                    batch["flags"][0] |= RESTART  # the stream begins: downstream can tell a restart from a loss
+                    first = False
                 raw_pub.put(codec.encode(Kind.RAW, batch))
             for name, value in source.counters().items():
                 if value != reported.get(name, 0):

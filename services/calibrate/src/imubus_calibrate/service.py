@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 from imubus_contract import codec, keys, messages
+from imubus_contract.sequence import SeqWatch
 from imubus_contract.service import Service
 
 from .bias import BiasParams, BiasTracker
@@ -264,7 +265,11 @@ def run(args: argparse.Namespace, profile: Profile, still: StillLimits, calibrat
                                             congestion_control=zenoh.CongestionControl.BLOCK)
         cal_key, zero_key = keys.calibration(svc.device), keys.calibration_zero_rate(svc.device)
 
+        seqs = SeqWatch()
+        started = False
+
         def on_raw(sample: zenoh.Sample) -> None:
+            nonlocal started
             try:
                 _, raw = codec.decode(sample.payload.to_bytes(), expected=messages.Kind.RAW)
             except codec.CodecError as e:
@@ -272,8 +277,12 @@ def run(args: argparse.Namespace, profile: Profile, still: StillLimits, calibrat
                 return
             try:
                 svc.count("samples_in", len(raw))
+                svc.count_seen(seqs.follow(raw))
                 out = cal.process(raw)
                 if len(out):
+                    if not started:
+                        out["flags"][0] |= messages.RESTART  # this stream begins here
+                        started = True
                     pub.put(codec.encode(messages.Kind.CALIBRATED, out))
                     svc.count("samples_out", len(out))
                     svc.observe_latency(out["t_host_ns"])

@@ -6,12 +6,12 @@ from dataclasses import dataclass
 import numpy as np
 from imubus_contract import frames, messages
 from imubus_contract.messages import (ACC_SATURATED, GAP, GYRO_SATURATED, GYRO_Z_ABSENT, HAS_BIAS,
-                                      INPUT_REJECTED, ZERO_RATE_UNCALIBRATED)
+                                      INPUT_REJECTED, RESTART, ZERO_RATE_UNCALIBRATED)
 
 from .filters.base import Filter
 
 # Input flags that still describe the attitude computed from the sample, so they are passed on.
-PASSED_ON = GAP | ZERO_RATE_UNCALIBRATED | ACC_SATURATED | GYRO_SATURATED | GYRO_Z_ABSENT
+PASSED_ON = GAP | RESTART | ZERO_RATE_UNCALIBRATED | ACC_SATURATED | GYRO_SATURATED | GYRO_Z_ABSENT
 
 
 @dataclass
@@ -33,6 +33,7 @@ class Runner:
         self._t_last = None
         self._calibration = None  # calibration_id of the last sample
         self.restarts = 0  # restarts on a new calibration
+        self.stream_restarts = 0  # restarts at a RESTART sample after the first
 
     def _without_z_gyro(self) -> None:
         """The stream has no Z gyro: a filter that can treat that rate as unknown is told so."""
@@ -45,29 +46,34 @@ class Runner:
         """Fuse N samples: t (N,) in s (float) or ns (integer), gyro (N, 3) rad/s, acc (N, 3) m/s².
 
         in_flags (N,) are the samples' own flags: an ACC_SATURATED sample does not use its
-        accelerometer, a GYRO_SATURATED one does not use its gyro. calibration_id (N,) names the
+        accelerometer, a GYRO_SATURATED one does not use its gyro, and at a RESTART one (the source
+        started again: its time may go back) the filter starts afresh. calibration_id (N,) names the
         calibration each sample was converted with: where it changes (a new gyro zero, which
         calibrate measures only while the device is still), the filter restarts from that
         sample's accelerometer, dropping what the old zero's error had integrated.
         """
-        if calibration_id is None:
-            return self._segment(t, gyro, acc, in_flags)
-        ids = np.asarray(calibration_id)
-        starts = set((np.flatnonzero(ids[1:] != ids[:-1]) + 1).tolist())
-        if len(ids):
+        n = len(t)
+        starts = set()
+        if in_flags is not None:
+            starts |= set(np.flatnonzero(np.asarray(in_flags) & RESTART).tolist())
+            self.stream_restarts += len(starts - {0} if self._t_last is None else starts)
+        if calibration_id is not None and n:
+            ids = np.asarray(calibration_id)
+            changes = set((np.flatnonzero(ids[1:] != ids[:-1]) + 1).tolist())
             if self._calibration is not None and ids[0] != self._calibration:
-                starts.add(0)
+                changes.add(0)
             self._calibration = ids[-1]
+            self.restarts += len(changes)
+            starts |= changes
         if not starts:
             return self._segment(t, gyro, acc, in_flags)
-        in_flags = np.zeros(len(ids), dtype=np.uint32) if in_flags is None else in_flags
-        bounds = sorted(starts | {0, len(ids)})
+        in_flags = np.zeros(n, dtype=np.uint32) if in_flags is None else in_flags
+        bounds = sorted(starts | {0, n})
         parts = []
         for a, b in zip(bounds[:-1], bounds[1:]):
             if a in starts:
                 self.filter.reset()
                 self._t_last = None
-                self.restarts += 1
             parts.append(self._segment(t[a:b], gyro[a:b], acc[a:b], in_flags[a:b]))
         return Result(*(np.concatenate([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(Result)))
 

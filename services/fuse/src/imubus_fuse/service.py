@@ -14,7 +14,8 @@ from collections import deque
 import zenoh
 from imubus_contract import codec, keys
 from imubus_contract.codec import CodecError
-from imubus_contract.messages import GAP, Kind
+from imubus_contract.messages import GAP, RESTART, Kind
+from imubus_contract.sequence import SeqWatch
 from imubus_contract.service import Service
 
 from . import attitude
@@ -85,6 +86,7 @@ class Pipeline:
         self.name = filt.name
         self.runner = attitude.Runner(filt)
         self.restarts = 0  # on a new calibration, by runners replaced after a failure
+        self.stream_restarts = 0  # at a RESTART sample, by runners replaced after a failure
         self._params = (None, {})  # (params, their dict): asdict per batch would cost more than fusing it
         self.key = keys.attitude(svc.device, filt.name)
         self.publisher = svc.session.declare_publisher(self.key, congestion_control=zenoh.CongestionControl.BLOCK)
@@ -150,6 +152,8 @@ class Pipeline:
         if self._gap:
             records["flags"][0] |= GAP
             self._gap = False
+        if not self.batches:
+            records["flags"][0] |= RESTART  # this stream begins here
         self.publisher.put(codec.encode(Kind.ATTITUDE, records))
         self.svc.observe_latency(batch["t_host_ns"])
         self.samples += len(batch)
@@ -171,6 +175,7 @@ class Pipeline:
             return
         try:
             self.restarts += self.runner.restarts
+            self.stream_restarts += self.runner.stream_restarts
             self.runner = attitude.Runner(self.filter)  # resets the filter: it starts again from the next sample
             self._gap = True
         except Exception as e:
@@ -190,6 +195,7 @@ class Pipeline:
                 "dropped_batches": self.dropped_batches, "dropped_samples": self.dropped_samples,
                 "failures": self.failures, "failed_samples": self.failed_samples, "last_error": self.last_error,
                 "restarts_on_new_calibration": self.restarts + self.runner.restarts,
+                "restarts_on_stream_restart": self.stream_restarts + self.runner.stream_restarts,
                 "rejected": dict(self.filter.rejected)}
 
 
@@ -208,6 +214,7 @@ def serve(args, filters: list[Filter]) -> int:
 
         pipelines.extend(Pipeline(svc, f, queue_batches, max_failures, report) for f in filters)
         closed = threading.Event()
+        seqs = SeqWatch()
 
         def on_sample(sample: zenoh.Sample) -> None:
             if closed.is_set():
@@ -220,6 +227,7 @@ def serve(args, filters: list[Filter]) -> int:
             if len(batch) == 0:
                 svc.count("empty_batches")
                 return
+            svc.count_seen(seqs.follow(batch))
             handoff = Handoff(svc, batch, len(pipelines), report)
             for p in pipelines:
                 p.offer(handoff)

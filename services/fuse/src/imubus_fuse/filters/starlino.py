@@ -3,9 +3,22 @@
 import math
 from dataclasses import dataclass
 
-from imubus_contract.messages import GYRO_SKIPPED
+from imubus_contract.messages import ACC_DISTURBED, GYRO_SKIPPED
+from imubus_contract.units import STANDARD_GRAVITY
 
 from .base import UP, Filter, Params, normalize, param, register
+
+
+# The seed uses every accelerometer reading; one this far from 1 g is not gravity alone, so the
+# sample is flagged ACC_DISTURBED (the arithmetic stays the seed's).
+DISTURBED_G = 0.25
+
+
+def disturbed(acc) -> int:
+    """ACC_DISTURBED when | |acc| - 1 g | > DISTURBED_G (acc m/s², None: not used), else 0."""
+    if acc is None or abs(math.hypot(*acc) / STANDARD_GRAVITY - 1.0) <= DISTURBED_G:
+        return 0
+    return ACC_DISTURBED
 
 
 @dataclass(frozen=True)
@@ -65,13 +78,13 @@ class Starlino(Filter):
             r_gyro = (rx_gyro, ry_gyro, rz_gyro)
 
         self._fuse(r_gyro, acc)
-        return flags
+        return flags | disturbed(acc)
 
     def _step_without_gyro(self, acc, dt: float) -> int:
         # An untrusted gyro: Rgyro = Rest(n-1), as the seed does when the gyro cannot be used;
         # the rate memory keeps the last trusted rate.
         self._fuse(self._rest, acc)
-        return 0
+        return disturbed(acc)
 
     def _fuse(self, r_gyro, acc) -> None:
         """Rest(n) from Rgyro and Racc (None: not trusted) with the seed's weighted mean."""

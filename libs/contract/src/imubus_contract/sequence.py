@@ -1,0 +1,53 @@
+"""Following one input stream's seq: samples missing before each sample, and where the stream restarted."""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .messages import GAP, RESTART
+
+
+@dataclass(frozen=True)
+class Seen:
+    """What one batch showed: masks (n,) of the samples after a hole and of restarts, and the counts."""
+
+    after_hole: np.ndarray
+    restart: np.ndarray
+    missing: int  # samples missing before this batch's samples
+    restarts: int  # restarts in this batch (a stream's very first sample is its start, not one)
+
+
+class SeqWatch:
+    """Feed each batch of one stream; tells which samples follow a hole in seq and which begin a restart.
+
+    A restart is a sample flagged RESTART, or a seq that does not move forward (a source restarted
+    without saying so): not a loss. A seq that skips forward is a loss of that many samples, upstream
+    or on the way.
+    """
+
+    def __init__(self):
+        self.last: int | None = None  # seq of the last sample seen
+
+    def observe(self, seq: np.ndarray, flags: np.ndarray) -> Seen:
+        """What one batch's seq (u8) and flags (u4) show."""
+        seq = np.asarray(seq).astype(np.int64)
+        if not len(seq):
+            return Seen(np.zeros(0, bool), np.zeros(0, bool), 0, 0)
+        prev = np.empty_like(seq)
+        prev[1:] = seq[:-1]
+        prev[0] = seq[0] - 1 if self.last is None else self.last
+        step = seq - prev
+        restart = ((np.asarray(flags) & RESTART) != 0) | (step <= 0)
+        after_hole = ~restart & (step > 1)
+        seen = Seen(after_hole, restart, int((step[after_hole] - 1).sum()),
+                    int(np.count_nonzero(restart[1:] if self.last is None else restart)))
+        self.last = int(seq[-1])
+        return seen
+
+    def follow(self, batch: np.ndarray) -> Seen:
+        """observe() a decoded batch and flag what it showed (GAP after a hole, RESTART where seq went
+        back unannounced), so that this stage and the later ones act on it."""
+        seen = self.observe(batch["seq"], batch["flags"])
+        batch["flags"][seen.after_hole] |= GAP
+        batch["flags"][seen.restart] |= RESTART
+        return seen

@@ -1,0 +1,86 @@
+"""A restarted source is told from a loss: RESTART on the first sample of every stream, and every
+stage's counters and filters treat it as a discontinuity, not as lost or out-of-order samples."""
+
+import json
+import threading
+
+import numpy as np
+
+from conftest import start_service, stop_service, wait_until
+from imubus_contract import codec, keys, messages
+from imubus_contract.messages import GAP, INPUT_REJECTED, RESTART, Kind
+from imubus_contract.sequence import SeqWatch
+
+DEVICE = "restart"
+ALGORITHMS = ("starlino", "inertial")
+
+
+def test_seq_watch_tells_a_restart_from_a_hole():
+    w = SeqWatch()
+    seen = w.observe(np.array([0, 1, 2]), np.array([RESTART, 0, 0]))
+    assert seen.restarts == 0 and seen.missing == 0  # a stream's first sample is its start
+    seen = w.observe(np.array([3, 6, 7]), np.zeros(3, np.uint32))
+    assert seen.missing == 2 and seen.after_hole.tolist() == [False, True, False]
+    seen = w.observe(np.array([0, 1]), np.array([RESTART, 0]))  # announced
+    assert seen.restarts == 1 and seen.missing == 0 and seen.restart.tolist() == [True, False]
+    seen = w.observe(np.array([0, 1]), np.zeros(2, np.uint32))  # unannounced: seq went back
+    assert seen.restarts == 1 and seen.missing == 0
+    batch = messages.empty(Kind.CALIBRATED, 3)
+    batch["seq"] = [5, 9, 0]
+    w.follow(batch)
+    assert batch["flags"].tolist() == [GAP, GAP, RESTART]  # 2 -> 5 and 5 -> 9 are holes, 0 a restart
+
+
+def test_a_restarted_acquire_is_a_restart_downstream(rendezvous):
+    s = rendezvous.session
+    got = {k: [] for k in ("raw", "calibrated", *ALGORITHMS)}
+    status, lock = {}, threading.Lock()
+
+    def collect(name):
+        def on_sample(sample):
+            with lock:
+                got[name].append(codec.decode(sample.payload.to_bytes())[1])
+        return on_sample
+
+    def on_status(sample):
+        report = json.loads(sample.payload.to_string())
+        with lock:
+            status[report["service"]] = report
+
+    subs = [s.declare_subscriber(keys.raw(DEVICE), collect("raw")),
+            s.declare_subscriber(keys.calibrated(DEVICE), collect("calibrated")),
+            s.declare_subscriber(keys.status(DEVICE, "*"), on_status)]
+    subs += [s.declare_subscriber(keys.attitude(DEVICE, a), collect(a)) for a in ALGORITHMS]
+    common = rendezvous.service_args(DEVICE) + ["--status-period", "0.2"]
+    services = [start_service("imubus_calibrate", common + ["--zero-rate-window", "0.5"]),
+                start_service("imubus_fuse", common + ["--algorithm", ",".join(ALGORITHMS)])]
+    try:
+        wait_until(lambda: {"calibrate", "fuse"} <= status.keys(), 30, what="calibrate and fuse")
+        for run in range(2):
+            acquire = start_service("imubus_acquire", common + ["--source", "sim", "--rate", "200"])
+            wait_until(lambda: sum(map(len, got["starlino"])) >= 400 * (run + 1), 30,
+                       what=f"attitude of acquire's run {run + 1}")
+            code, _, err = stop_service(acquire)
+            assert code == 0, err[-3000:]
+        wait_until(lambda: status["fuse"]["counters"].get("input_restarts") == 1
+                   and status["calibrate"]["counters"].get("input_restarts") == 1, 10,
+                   what="both stages to count the restart")
+    finally:
+        for p in services:
+            stop_service(p)
+        for sub in subs:
+            sub.undeclare()
+    for name, batches in got.items():
+        records = np.concatenate(batches)
+        starts = np.flatnonzero(records["flags"] & RESTART)
+        assert starts[0] == 0 and len(starts) == 2, (name, starts)  # each run begins flagged
+        assert records["seq"][starts[1]] == 0 and records["seq"][starts[1] - 1] > 0, name
+        assert not np.any(records["flags"] & GAP), name  # a restart is not a loss
+        if name in ALGORITHMS:
+            # The filter started again from the new run's accelerometer instead of rejecting its times
+            # as going back.
+            assert not np.any(records["flags"] & INPUT_REJECTED), name
+    for service in ("calibrate", "fuse"):
+        assert status[service]["counters"].get("input_missing", 0) == 0, status[service]
+    algos = status["fuse"]["detail"]["algorithms"]
+    assert all(algos[a]["restarts_on_stream_restart"] == 1 for a in ALGORITHMS), algos
