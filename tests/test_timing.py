@@ -268,6 +268,38 @@ def test_host_clock_step_is_followed(step_ns):
     assert not any(s.gap for s in stamps) and not tl.errors
 
 
+def stalled(rate_hz: float, before_s: float, stall_s: float, after_s: float, drain_rate_hz: float | None,
+            seed: int = 17):
+    """Emission and arrival (host ns) of a stream whose output is held for stall_s, then flushed.
+
+    The samples held back arrive in one read (drain_rate_hz None) or drain at drain_rate_hz; the link
+    is first in, first out, so the samples emitted while the backlog drains arrive after it.
+    """
+    emit = HOST0 + np.arange(int(rate_hz * (before_s + stall_s + after_s))) * (1e9 / rate_hz)
+    arrival = bursty(emit, seed)
+    held = slice(int(rate_hz * before_s), int(rate_hz * (before_s + stall_s)))
+    release = emit[held.start] + stall_s * 1e9 + MIN_DELAY
+    n = held.stop - held.start
+    arrival[held] = release if drain_rate_hz is None else release + np.arange(n) * (1e9 / drain_rate_hz)
+    return emit, np.maximum.accumulate(arrival), held
+
+
+@pytest.mark.parametrize("drain_rate_hz", [None, 2000.0])  # flushed in one read, or drained at 10x the rate
+def test_device_time_backlog_after_a_stall_keeps_its_device_times(drain_rate_hz):
+    """250 s of samples held back, then delivered late: device time says when they were taken."""
+    emit, arrival, held = stalled(200, 20, 250, 60, drain_rate_hz)
+    tl = Timeline(time_wrap_us=WRAP)
+    stamps = run(tl, (emit - HOST0) // 1000, [None] * len(emit), arrival)
+    _, host, gap, _ = arrays(stamps)
+    check_host_times(host, arrival)
+    assert not gap.any() and not tl.errors
+    err = np.abs(host - (emit + MIN_DELAY))
+    # The backlog too: its late arrival is no new offset (what is left is 20 s of drift fit carried over 250 s).
+    assert err[10 * 200:].max() < 10_000_000
+    assert np.percentile(err[-20 * 200:], 99) < 1_000_000  # and the fit is as tight as before it
+    assert abs(tl.drift_ppm) < 10
+
+
 # -- no device time ----------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("nominal", [None, 98.0])  # no rate given, or one 2 % off

@@ -10,7 +10,9 @@ samples in bursts, so an arrival is the emission plus a constant plus a delay th
 negative, and the samples that arrive soonest after their emission show the constant. The envelope
 is the supporting line of the lower convex hull of per-window minima over the last HORIZON_NS that
 passes under their centre (the least-area line below all of them), so it is never above a sample it
-has seen: t_host_ns is never later than the sample's own arrival.
+has seen: t_host_ns is never later than the sample's own arrival. Samples held back by a stall and
+delivered late (a backlog, each window of it less late than the last) are left out of the fit: they
+only say the offset is lower, so they keep the times the line gives them, whatever the backlog's size.
 
 Dropped samples return None and count their reason in `errors`; so do the events that flag a gap:
   duplicate_seq     the same sequence number again (dropped)
@@ -98,6 +100,8 @@ class _Envelope:
         self._x = 0  # the last point's x
         self._window_end = 0
         self._cur: tuple[float, float] | None = None  # the current window's minimum
+        self._held: tuple[float, float] | None = None  # a late window's minimum not filed (yet)
+        self._late: float | None = None  # how far the last closed window was above the line, if late
 
     def rebase(self, keep_at: float | None = None, drift: float | None = None) -> None:
         """Forget the points; keep the drift (or set it), and keep the line's value at keep_at if given."""
@@ -105,7 +109,7 @@ class _Envelope:
         if drift is not None:
             self.d = drift
         self.minima.clear()
-        self._cur = None
+        self._cur = self._held = self._late = None
         self.a = None if level is None else level - self.d * keep_at
         self._fit_a = self.a
 
@@ -141,9 +145,10 @@ class _Envelope:
 
     def _close(self, x: int) -> None:
         """File the current window's minimum and re-fit the line (x: the point about to be added)."""
+        if not self._file(self._cur):
+            return
         m = self.minima
-        m.append(self._cur)
-        while m[0][0] < self._cur[0] - HORIZON_NS:
+        while len(m) > 1 and m[0][0] < m[-1][0] - HORIZON_NS:  # the last one filed stays, however old
             m.popleft()
         a, d = self._fit_a, self.d
         if len(m) >= STEP_UP_WINDOWS and all(y - (a + d * x) > STEP_UP_NS for x, y in list(m)[-STEP_UP_WINDOWS:]):
@@ -161,6 +166,31 @@ class _Envelope:
         # The new slope applies at once, pivoting the line in use about the current x.
         self.a += (self.d - line[1]) * x
         self._fit_a, self.d = line
+
+    def _file(self, point: tuple[float, float]) -> bool:
+        """Add a window's minimum to the points the line is fitted to, unless a backlog is draining.
+
+        A window more than STEP_UP_NS above the line, and by STEP_UP_NS less than the window before, is
+        a held-back backlog arriving: such points only bound the offset from above and, once they filled
+        the horizon, would re-fit the line to the backlog's lateness, so they are held out. A late window
+        that is about as late as the one before, or later, is a step or a slow clock: it is filed, with
+        the window held before it.
+        """
+        r = point[1] - (self._fit_a + self.d * point[0])
+        if r <= STEP_UP_NS:
+            self._held = self._late = None
+            self.minima.append(point)
+            return True
+        draining = self._late is None or r < self._late - STEP_UP_NS
+        self._late = r
+        if draining:
+            self._held = point  # the first late window waits for the next to say which it is
+            return False
+        if self._held is not None:
+            self.minima.append(self._held)
+            self._held = None
+        self.minima.append(point)
+        return True
 
 
 class Timeline:
