@@ -343,6 +343,20 @@ def test_without_device_time_a_long_silence_resynchronises():
     assert np.abs(host[520:] - arrivals[520:]).max() < 10_000  # back on the arrivals (a steady link)
 
 
+@pytest.mark.parametrize("rate_hz", [205.0, 195.0])
+def test_without_device_time_a_rate_off_the_nominal_is_absorbed(rate_hz):
+    """The device really sends 205 (or 195) Hz where 200 was said: the drift fit takes it up, for good."""
+    emit = HOST0 + np.arange(int(rate_hz * 120)) * (1e9 / rate_hz)
+    arrival = bursty(emit, 31)
+    tl = Timeline(nominal_rate_hz=200)
+    _, host, gap, _ = arrays(run(tl, [None] * len(emit), [None] * len(emit), arrival))
+    assert len(host) == len(emit) and not gap.any() and not tl.errors
+    check_host_times(host, arrival)
+    err = np.abs(host - emit - MIN_DELAY)[int(10 * rate_hz):]
+    assert np.percentile(err, 99) < 2_000_000 and err[-int(60 * rate_hz):].max() < 5_000_000
+    assert tl.rate_hz == pytest.approx(rate_hz, rel=1e-4)
+
+
 # -- interface -------------------------------------------------------------------------------------------
 
 def test_stamp_and_estimates_before_any_sample():

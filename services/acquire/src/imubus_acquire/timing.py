@@ -151,7 +151,8 @@ class _Envelope:
         while len(m) > 1 and m[0][0] < m[-1][0] - HORIZON_NS:  # the last one filed stays, however old
             m.popleft()
         a, d = self._fit_a, self.d
-        if len(m) >= STEP_UP_WINDOWS and all(y - (a + d * x) > STEP_UP_NS for x, y in list(m)[-STEP_UP_WINDOWS:]):
+        if len(m) >= STEP_UP_WINDOWS and all(y - (a + d * x) > STEP_UP_NS for x, y in list(m)[-STEP_UP_WINDOWS:]) \
+                and not self._rising(a, d):
             for _ in range(len(m) - STEP_UP_WINDOWS):  # the offset stepped up: the older points are stale
                 m.popleft()
         line = None
@@ -166,6 +167,16 @@ class _Envelope:
         # The new slope applies at once, pivoting the line in use about the current x.
         self.a += (self.d - line[1]) * x
         self._fit_a, self.d = line
+
+    def _rising(self, a: float, d: float) -> bool:
+        """Do the last STEP_UP_WINDOWS minima rise above the line (a, d) as a clock slower than d would?
+
+        Such a rise is a drift still to fit (an even timeline's period a little short, say), not a step:
+        pruning for a step every few windows would keep the fit from ever spanning MIN_SPAN_NS.
+        """
+        (x0, y0), (x1, y1) = self.minima[-STEP_UP_WINDOWS], self.minima[-1]
+        rise = (y1 - (a + d * x1)) - (y0 - (a + d * x0))
+        return rise > STEP_UP_NS and rise <= MAX_DRIFT * (x1 - x0)
 
     def _file(self, point: tuple[float, float]) -> bool:
         """Add a window's minimum to the points the line is fitted to, unless a backlog is draining.
