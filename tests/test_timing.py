@@ -50,6 +50,26 @@ def run(tl: Timeline, devs, seqs, arrivals):
             for d, s, a in zip(devs, seqs, arrivals)]
 
 
+def queued(arrivals, read_max: int | None = None) -> np.ndarray:
+    """How many samples follow each one in its read, as the serial source says: a read is the samples
+    sharing an arrival, cut into reads of at most read_max (a tty hands a backlog over in pieces)."""
+    arrivals = np.asarray(arrivals)
+    starts = np.r_[0, np.flatnonzero(np.diff(arrivals)) + 1]
+    ends = np.r_[starts[1:], len(arrivals)]
+    out = np.empty(len(arrivals), dtype=np.int64)
+    for a, b in zip(starts, ends):
+        size = read_max or b - a
+        for c in range(a, b, size):
+            d = min(c + size, b)
+            out[c:d] = np.arange(d - c)[::-1]
+    return out
+
+
+def run_reads(tl: Timeline, arrivals, read_max: int | None = None):
+    """Push samples without device time or seq, read by read as the serial source does; the stamps."""
+    return [tl.push(None, None, int(a), int(q)) for a, q in zip(arrivals, queued(arrivals, read_max))]
+
+
 def arrays(stamps):
     ok = [s for s in stamps if s is not None]
     return (np.array([s.t_sensor_ns for s in ok]), np.array([s.t_host_ns for s in ok]),
@@ -302,12 +322,13 @@ def test_device_time_backlog_after_a_stall_keeps_its_device_times(drain_rate_hz)
 
 # -- no device time ----------------------------------------------------------------------------------
 
+@pytest.mark.parametrize("by_read", [False, True])  # told how many follow in the read, or not
 @pytest.mark.parametrize("nominal", [None, 98.0])  # no rate given, or one 2 % off
-def test_without_device_time_an_even_timeline(nominal):
+def test_without_device_time_an_even_timeline(nominal, by_read):
     true_rate = 100.0
     x, emit, arrival, _ = device_stream(true_rate, 40, 0, seed=11)
     tl = Timeline(nominal_rate_hz=nominal)
-    stamps = run(tl, [None] * len(x), [None] * len(x), arrival)
+    stamps = run_reads(tl, arrival) if by_read else run(tl, [None] * len(x), [None] * len(x), arrival)
     t_sensor, host, gap, _ = arrays(stamps)
     assert len(t_sensor) == len(x) and not gap.any() and not tl.errors
     steps = np.diff(t_sensor[0 if nominal else 300:])  # without a rate: fixed after a 2 s warm-up
@@ -357,6 +378,93 @@ def test_without_device_time_a_rate_off_the_nominal_is_absorbed(rate_hz):
     assert tl.rate_hz == pytest.approx(rate_hz, rel=1e-4)
 
 
+def flushed(stall_s: float, held: int, after_s: float = 20.0, seed: int = 21):
+    """Arrivals of 20 s of a 200 Hz stream, then a stall after which `held` samples arrive in one read.
+
+    With held = 200·stall_s the backlog is what the stall held back; with more, it holds samples that
+    no elapsed time accounts for (a buffer flushed). Returns the arrivals and where the backlog starts.
+    """
+    before = bursty(HOST0 + np.arange(20 * 200) * 5e6, seed)
+    release = int(before[-1] + stall_s * 1e9)
+    after = bursty(release + np.arange(1, int(after_s * 200)) * 5e6, seed + 1)
+    return np.maximum.accumulate(np.r_[before, np.full(held, release), after]), len(before)
+
+
+@pytest.mark.parametrize("nominal", [200.0, None])
+def test_without_device_time_a_burst_beyond_the_elapsed_time_drops_its_oldest(nominal):
+    """50 000 samples more than a 1 s stall can hold, in one read: the even timeline would run 250 s ahead."""
+    arrival, start = flushed(1.0, 50_200)
+    tl = Timeline(nominal_rate_hz=nominal)
+    stamps = run_reads(tl, arrival[:start])
+    offset = tl.offset_ns
+    stamps += run_reads(tl, arrival[start:])
+    kept = np.array([s is not None for s in stamps])
+    t_sensor, host, gap, _ = arrays(stamps)
+    check_host_times(host, arrival[kept])
+    assert np.all(np.diff(t_sensor) > 0)
+    # The oldest go, counted; what the stall's second holds (the last 200 or so) stays, the first of it
+    # flagged GAP.
+    dropped = int((~kept).sum())
+    assert tl.errors == {"burst": 1, "burst_dropped": dropped} and abs(dropped - 50_000) <= 5
+    assert not kept[start:start + dropped].any() and kept[start + dropped:].all()
+    assert list(np.flatnonzero(gap)) == [start]
+    # The timeline stays on the wall clock: the host time of t_sensor 0 moves by the link's jitter only.
+    assert abs(tl.offset_ns - offset) < 20_000_000
+    # Back at the live edge from the burst's last sample on: as close to the arrivals as before it.
+    lag = arrival[kept] - host
+    live = start + 50_200 - dropped - 1
+    assert lag[live:].max() < 100_000_000 and np.median(lag[live:]) < np.median(lag[2000:start]) + 1_000_000
+    assert tl.rate_hz == pytest.approx(200, rel=5e-3) and abs(tl.drift_ppm) < 5000
+
+
+@pytest.mark.parametrize("read_max", [None, 195])  # one read, or the pieces a tty hands it over in
+def test_without_device_time_a_backlog_the_stall_holds_keeps_its_times(read_max):
+    """250 s stalled, the 50 000 samples held back flushed at once: each gets its period back in time."""
+    arrival, start = flushed(250.0, 50_000)
+    tl = Timeline(nominal_rate_hz=200)
+    t_sensor, host, gap, _ = arrays(run_reads(tl, arrival, read_max))
+    assert len(host) == len(arrival) and not gap.any() and not tl.errors
+    check_host_times(host, arrival)
+    backlog = slice(start, start + 50_000)
+    assert np.abs(np.diff(host[backlog]) - 5_000_000).max() < 1_000  # the period, with the drift fitted
+    lag = arrival - host
+    assert lag[backlog.stop - 1] <= lag[2000:start].max()  # the last of it, as late as any live sample
+    assert np.diff(t_sensor).max() == 5_000_000
+
+
+def test_without_device_time_a_backlog_short_of_its_stall_is_a_silence_after_it():
+    """A 2 s stall of which only the first 100 samples were kept (a buffer full): gap on the next read."""
+    arrival, start = flushed(2.0, 100)
+    tl = Timeline(nominal_rate_hz=200)
+    stamps = run_reads(tl, arrival)
+    _, host, gap, _ = arrays(stamps)
+    check_host_times(host, arrival)
+    assert tl.errors == {"silence": 1} and list(np.flatnonzero(gap)) == [start + 100]
+    assert np.diff(host[start - 1:start + 100]).max() < 6_000_000  # the backlog follows on from before
+    assert (arrival - host)[start + 100:].max() < 100_000_000  # and then the timeline is live again
+
+
+def test_without_device_time_a_burst_drained_over_many_reads():
+    """A 1 s stall, then 20 000 samples too many drained over 10 s, read every 10 ms."""
+    before = bursty(HOST0 + np.arange(20 * 200) * 5e6, 41)
+    release = before[-1] + 1e9
+    sent = release + np.arange(20_000 + 200 + 10 * 200) / 2400 * 1e9  # 2400 lines/s: 12 x the rate
+    drained = np.ceil((sent - release) / 1e7) * 1e7 + release  # each read takes what came in 10 ms
+    after = bursty(sent[-1] + np.arange(1, 20 * 200) * 5e6, 42)
+    arrival = np.maximum.accumulate(np.r_[before, drained, after]).astype(np.int64)
+    tl = Timeline(nominal_rate_hz=200)
+    stamps = run_reads(tl, arrival)
+    kept = np.array([s is not None for s in stamps])
+    t_sensor, host, gap, _ = arrays(stamps)
+    check_host_times(host, arrival[kept])
+    assert tl.errors["burst"] == 1 and tl.errors["burst_dropped"] == (~kept).sum() > 20_000
+    assert gap[np.searchsorted(np.flatnonzero(kept), len(before))]  # the first kept after drops says so
+    # Each read keeps what the 10 ms since the last can hold; the clock mapping learns nothing from it.
+    end = np.searchsorted(np.flatnonzero(kept), len(before) + len(drained))
+    assert (arrival[kept] - host)[end:].max() < 100_000_000
+    assert abs(tl.drift_ppm) < 500 and tl.rate_hz == pytest.approx(200, rel=1e-3)
+
+
 # -- interface -------------------------------------------------------------------------------------------
 
 def test_stamp_and_estimates_before_any_sample():
@@ -372,6 +480,11 @@ def test_stamp_and_estimates_before_any_sample():
 def test_bad_configuration_is_refused(kwargs):
     with pytest.raises(ValueError):
         Timeline(**kwargs)
+
+
+def test_a_negative_queued_count_is_refused():
+    with pytest.raises(ValueError, match="queued"):
+        Timeline().push(None, None, 5_000, queued=-1)
 
 
 def test_push_is_cheap():

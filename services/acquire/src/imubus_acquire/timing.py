@@ -14,6 +14,15 @@ has seen: t_host_ns is never later than the sample's own arrival. Samples held b
 delivered late (a backlog, each window of it less late than the last) are left out of the fit: they
 only say the offset is lower, so they keep the times the line gives them, whatever the backlog's size.
 
+Without device time the arrivals are all there is. The link is first in, first out, so a sample that
+came with `queued` more in the same read was due `queued` periods before the read's arrival: a
+backlog flushed at once is placed back over the stall that held it, the last of it at the arrival.
+The even timeline may run ahead of when samples were due only by BURST_NS, plus MAX_DRIFT of the
+time that passes (a rate not yet fitted); a read holding more samples than the time since the last
+one can, a burst, loses its oldest until the rest fit, and the first one kept is flagged a gap and
+placed at its due time. So t_sensor_ns keeps to the wall clock and t_host_ns to the arrivals, however
+many samples a flushed buffer holds; only the samples no elapsed time accounts for are dropped.
+
 Dropped samples return None and count their reason in `errors`; so do the events that flag a gap:
   duplicate_seq     the same sequence number again (dropped)
   out_of_order_seq  the sequence number stepped back a little (dropped)
@@ -22,7 +31,10 @@ Dropped samples return None and count their reason in `errors`; so do the events
                     host clock, or a reconnect that does not continue): a new segment starts
   seq_gap           the sequence number skipped samples (lost = how many)
   time_gap          device time skipped more than 1.5 periods, no seq to count (lost estimated)
-  silence           neither time nor seq, and no sample for SILENCE_PERIODS periods (>= SILENCE_MIN_NS)
+  silence           neither time nor seq, and no sample due for SILENCE_PERIODS periods (>= SILENCE_MIN_NS)
+                    before a short read, or a backlog that left the timeline that far behind
+  burst             without device time, more samples came than the time since the last one holds
+  burst_dropped     ... and this many of the oldest of them were dropped (the next one kept: a gap)
 A new segment continues t_sensor_ns one period after the last sample (it stays monotonic) and
 re-fits the offset, keeping the drift.
 """
@@ -47,6 +59,7 @@ CONTINUE_TOL_NS = 200_000_000  # a jump matches the host clock within this (+ CO
 CONTINUE_TOL_FRACTION = 0.02
 SILENCE_PERIODS = 5
 SILENCE_MIN_NS = 100_000_000  # shorter pauses are ordinary USB stalls, with the samples held back
+BURST_NS = 100_000_000  # without device time, the timeline runs ahead of the arrivals by at most this
 BOOT_DELTAS = 5  # the median of the first deltas bootstraps the device period
 RATE_SPAN_NS = 30_000_000_000  # the period estimate forgets by halves beyond this span
 WARMUP_NS = 2_000_000_000  # without time or a nominal rate, the period is fixed after this long
@@ -243,11 +256,18 @@ class Timeline:
         self._last_dev: int | None = None
         self._last_seq: int | None = None
         self._last_arrival = 0
+        self._last_due = 0  # when the last sample was due: its arrival, or earlier in a read (see push)
         self._x = -1  # its t_sensor_ns
         self._x_dev = 0  # its device time on the t_sensor scale (before the strictly-increasing bump)
         self._last_host: int | None = None
         self._back_streak = 0
         self._reconnected = False
+        self._read_ended = True  # the last sample was the last of its read
+        self._lead = 0.0  # how far the even timeline was let run ahead of the due times lately, ns ...
+        self._lead_at = 0  # ... as of this due time (it leaks at MAX_DRIFT)
+        self._bursting = False  # a burst's excess was dropped, and the lead has not leaked away since
+        self._behind = False  # a backlog continued the timeline across a pause, and it has not caught up
+        self._burst = False  # samples were dropped as a burst's excess since the last one kept
 
     # -- reported estimates -------------------------------------------------------------------------
     @property
@@ -276,21 +296,29 @@ class Timeline:
             self._reconnected = True
 
     # -- the step -----------------------------------------------------------------------------------
-    def push(self, device_time_us: int | None, seq: int | None, arrival_ns: int) -> Stamp | None:
+    def push(self, device_time_us: int | None, seq: int | None, arrival_ns: int, queued: int = 0) -> Stamp | None:
         """Stamp one sample (device time µs and seq as sent, either may be None; arrival host ns).
 
-        None means: drop it (duplicate, out of order, time backwards), with the reason counted.
+        queued: how many more samples came in the same read after this one. Without device time they say
+        when it was due: the link is first in, first out, so `queued` periods before the arrival.
+        None means: drop it (duplicate, out of order, time backwards, a burst's excess), with the reason counted.
         """
+        if queued < 0:
+            raise ValueError(f"queued counts the samples after this one in its read, got {queued!r}")
         arrival_ns = int(arrival_ns)
         timed = device_time_us is not None
+        new_read, self._read_ended = self._read_ended, queued == 0
+        due_ns = arrival_ns
+        if not timed and self._p_seg is not None:
+            due_ns -= round(queued * self._p_seg * (1.0 + self._env.d))
         if not self._started:
             return self._accept(self._start(0, device_time_us, arrival_ns), device_time_us, seq, arrival_ns,
-                                False, 0)
+                                False, 0, due_ns)
         if self._reconnected or timed != self._timed:
-            return self._after_break(device_time_us, seq, arrival_ns)
+            return self._after_break(device_time_us, seq, arrival_ns, due_ns)
         if timed:
             return self._push_timed(int(device_time_us), seq, arrival_ns)
-        return self._push_untimed(seq, arrival_ns)
+        return self._push_untimed(seq, arrival_ns, due_ns, queued, new_read)
 
     def _push_timed(self, dev: int, seq: int | None, arrival_ns: int) -> Stamp | None:
         dt_ns = self._dev_delta_us(dev) * 1000
@@ -317,27 +345,100 @@ class Timeline:
         self._x_dev += dt_ns
         return self._accept(max(self._x_dev, self._x + 1), dev, seq, arrival_ns, lost > 0, lost)
 
-    def _push_untimed(self, seq: int | None, arrival_ns: int) -> Stamp | None:
+    def _push_untimed(self, seq: int | None, arrival_ns: int, due_ns: int, queued: int,
+                      new_read: bool) -> Stamp | None:
+        """A sample without device time onto the even timeline (due_ns: the latest it can have been taken)."""
+        host_period = self._host_period()
+        slots = 1
         if seq is not None:
-            host_period = self._host_period()
-            ds = self._seq_delta(seq, (arrival_ns - self._last_arrival) / host_period if host_period else None)
-            if ds <= 0:
-                return self._seq_backwards(ds, None, seq, arrival_ns)
-            lost = ds - 1
-            if lost:
-                self.errors["seq_gap"] += 1
-            return self._accept(self._advance(ds, arrival_ns), None, seq, arrival_ns, lost > 0, lost)
-        host_period = self._host_period() or DEFAULT_PERIOD_NS
-        if arrival_ns - self._last_arrival > max(SILENCE_PERIODS * host_period, SILENCE_MIN_NS):
+            slots = self._seq_delta(seq, (due_ns - self._last_due) / host_period if host_period else None)
+            if slots <= 0:
+                return self._seq_backwards(slots, None, seq, arrival_ns)
+        if self._p_seg is None:
+            return self._push_warming(slots, seq, arrival_ns)
+        x = self._anchor_x + round((self._k + slots - self._anchor_k) * self._p_seg)
+        lead = x + self._y_ref + self._env.a + self._env.d * x - due_ns  # > 0: its slot is after it was due
+        allowance = self._allowance(due_ns)
+        if lead > allowance:
+            # More samples came than their period allows since the last one: a burst, whose oldest go.
+            self._lead, self._lead_at = float(BURST_NS), due_ns
+            return self._burst_excess(seq)
+        if seq is None and new_read and self._silence(lead, due_ns, queued, host_period):
             self.errors["silence"] += 1
-            x = self._start(self._x + round(self._p_seg or DEFAULT_PERIOD_NS), None, arrival_ns)
-            return self._accept(x, None, None, arrival_ns, True, 0)
-        return self._accept(self._advance(1, arrival_ns), None, None, arrival_ns, False, 0)
+            x = self._start(self._x + round(self._p_seg), None, arrival_ns)
+            return self._accept(x, None, None, arrival_ns, True, 0, due_ns)
+        lost = slots - 1
+        if lost:
+            self.errors["seq_gap"] += 1
+        self._k += slots
+        if self._burst:
+            # Samples were dropped before this one: its slot means nothing, its due time does. The even
+            # timeline starts again there, on the line as it is.
+            env = self._env
+            x = max(round((due_ns - self._y_ref - env.a) / (1.0 + env.d)), self._x + 1)
+            self._anchor_x, self._anchor_k = x, self._k
+            lead = 0.0
+        elif lead > 0 and not self._bursting:
+            self._lead, self._lead_at = BURST_NS - allowance + lead, due_ns
+        # The envelope learns from a sample the line puts after its due time (lowering it), except the
+        # samples a burst pushed together, and from the last of a read, whose due time is its arrival.
+        learn = not self._bursting if lead > 0 else due_ns == arrival_ns
+        return self._accept(x, None, seq, arrival_ns, lost > 0, lost, due_ns, learn)
 
-    def _after_break(self, dev: int | None, seq: int | None, arrival_ns: int) -> Stamp | None:
+    def _allowance(self, due_ns: int) -> float:
+        """How much further (ns) the even timeline may run ahead of when this sample was due.
+
+        BURST_NS at once, given back at MAX_DRIFT of the time that passes (a rate not yet fitted): the
+        line is lowered as much. While a burst's excess is being dropped (until that is given back),
+        what is kept goes at its due time and lowers nothing, so a backlog drained read by read does not
+        pass for a fast clock.
+        """
+        lead = max(self._lead - MAX_DRIFT * max(due_ns - self._lead_at, 0), 0.0)
+        self._bursting = self._bursting and lead > 0.0
+        return BURST_NS - lead
+
+    def _silence(self, lead: float, due_ns: int, queued: int, host_period: float) -> bool:
+        """Does this read (lead: of its first sample) follow a silence? Also notes a backlog to catch up.
+
+        A read holding a silence's worth of samples or more is a held-back backlog, however long the
+        pause before it: it continues the timeline, and the reads after it catch up. A short read after
+        a pause, or one that finds the timeline still that far behind after a backlog, is a silence.
+        """
+        silence_ns = max(SILENCE_PERIODS * host_period, SILENCE_MIN_NS)
+        pause = due_ns - self._last_due > silence_ns
+        if (queued + 1) * host_period >= silence_ns:
+            self._behind = self._behind or pause
+            return False
+        behind = self._behind and -lead > silence_ns
+        self._behind = behind
+        return pause or behind
+
+    def _push_warming(self, slots: int, seq: int | None, arrival_ns: int) -> Stamp:
+        """Before the period is known (no device time, no nominal rate): a silence is a gap in arrivals."""
+        host_period = self._host_period() or DEFAULT_PERIOD_NS
+        if seq is None and arrival_ns - self._last_arrival > max(SILENCE_PERIODS * host_period, SILENCE_MIN_NS):
+            self.errors["silence"] += 1
+            x = self._start(self._x + round(DEFAULT_PERIOD_NS), None, arrival_ns)
+            return self._accept(x, None, None, arrival_ns, True, 0)
+        lost = slots - 1
+        if lost:
+            self.errors["seq_gap"] += 1
+        return self._accept(self._advance(slots, arrival_ns), None, seq, arrival_ns, lost > 0, lost)
+
+    def _burst_excess(self, seq: int | None) -> None:
+        """Drop a sample that the time since the last one cannot hold; the next one kept is flagged a gap."""
+        if not self._bursting:
+            self.errors["burst"] += 1
+        self._burst = self._bursting = True
+        self.errors["burst_dropped"] += 1
+        if seq is not None:
+            self._last_seq = seq  # it did come: the next seq is no loss
+        return None
+
+    def _after_break(self, dev: int | None, seq: int | None, arrival_ns: int, due_ns: int) -> Stamp | None:
         """The first sample after a reconnect (or a change of format): continue if it fits, else a new segment."""
         self._reconnected = False
-        elapsed = arrival_ns - self._last_arrival
+        elapsed = due_ns - self._last_due
         if dev is not None and self._timed:
             dt_ns = self._dev_delta_us(int(dev)) * 1000
             if dt_ns > 0 and self._matches_host(dt_ns, arrival_ns):
@@ -357,21 +458,23 @@ class Timeline:
                 if ds >= 1 and abs(ds * host_period - elapsed) <= CONTINUE_TOL_NS + CONTINUE_TOL_FRACTION * elapsed:
                     if ds > 1:
                         self.errors["seq_gap"] += 1
-                    return self._accept(self._advance(ds, arrival_ns), None, seq, arrival_ns, True, ds - 1)
-        return self._new_segment(dev, seq, arrival_ns)
+                    return self._accept(self._advance(ds, arrival_ns), None, seq, arrival_ns, True, ds - 1,
+                                        due_ns)
+        return self._new_segment(dev, seq, arrival_ns, due_ns)
 
     # -- segments -----------------------------------------------------------------------------------
-    def _new_segment(self, dev: int | None, seq: int | None, arrival_ns: int) -> Stamp:
+    def _new_segment(self, dev: int | None, seq: int | None, arrival_ns: int, due_ns: int | None = None) -> Stamp:
         """The device restarted (or its time is not to be trusted): continue t_sensor one period on."""
         self.errors["time_jump"] += 1
         period = self._period() or DEFAULT_PERIOD_NS
         return self._accept(self._start(self._x + max(round(period), 1), dev, arrival_ns), dev, seq, arrival_ns,
-                            True, 0)
+                            True, 0, due_ns)
 
     def _start(self, x: int, dev: int | None, arrival_ns: int) -> int:
         """Begin a segment at t_sensor x: the offset is fitted afresh, the drift kept."""
         self._started = True
         self._timed = dev is not None
+        self._lead, self._bursting, self._behind = 0.0, False, False
         self._x_dev = x
         self._k = self._anchor_k = 0
         self._anchor_x = x
@@ -428,27 +531,37 @@ class Timeline:
         return DEFAULT_PERIOD_NS
 
     # -- the host clock -----------------------------------------------------------------------------
-    def _accept(self, x: int, dev: int | None, seq: int | None, arrival_ns: int, gap: bool, lost: int) -> Stamp:
-        """Record the sample as the last one and map its t_sensor x onto the host clock."""
+    def _accept(self, x: int, dev: int | None, seq: int | None, arrival_ns: int, gap: bool, lost: int,
+                due_ns: int | None = None, learn: bool = True) -> Stamp:
+        """Record the sample as the last one and map its t_sensor x onto the host clock.
+
+        due_ns: the latest host time it can have been taken at (None: its arrival); learn: the envelope
+        takes its point (a segment's first point always).
+        """
+        due = arrival_ns if due_ns is None else due_ns
         self._x = x
         if dev is not None:
             self._last_dev = int(dev)
         self._last_seq = seq
         self._last_arrival = arrival_ns
+        self._last_due = due
         self._back_streak = 0
         self.samples += 1
         self.lost_total += lost
+        if self._burst:
+            gap, self._burst = True, False
         if self._y_ref is None:
-            self._y_ref = arrival_ns - x
+            self._y_ref = due - x
         env = self._env
-        env.add(x, float(arrival_ns - x - self._y_ref))
+        if learn or env.a is None:
+            env.add(x, float(due - x - self._y_ref))
         host = x + self._y_ref + round(env.a + env.d * x)
         if host > arrival_ns:
             self.clamped += 1
-            host = arrival_ns
+        host = min(host, due)
         last = self._last_host
         if last is not None and host <= last:
-            host = min(last + 1, arrival_ns)
+            host = min(last + 1, arrival_ns)  # monotonic before due, never after the arrival
         self._last_host = host
         return Stamp(x, host, gap, lost)
 
