@@ -20,7 +20,7 @@ import pytest
 from conftest import Rendezvous, stop_service, wait_until
 from imubus_acquire.formats import make_decoder, make_encoder
 from imubus_acquire.formats.base import Frame
-from imubus_acquire.serial_source import RawAssembler, SerialLink, SerialSource
+from imubus_acquire.serial_source import MAX_CHUNK, RawAssembler, SerialLink, SerialSource
 from imubus_acquire.sim import Simulator
 from imubus_contract import codec, keys, messages
 from imubus_contract.messages import GAP, GYRO_Z_ABSENT, Kind
@@ -91,6 +91,27 @@ def test_assembler_survives_any_bytes_and_counts_them():
     assert np.all(np.diff(out["t_sensor_ns"]) > 0) and np.all(out["counts"][:, :5] <= 1023)
 
 
+def test_assembler_places_a_read_of_samples_without_time_back_from_its_arrival():
+    """acc_gyro lines without micros(): a backlog in one read spreads back, a burst's excess is dropped."""
+    enc = make_encoder("acc_gyro")
+    lines = [enc.encode(Frame(f.counts)) for f in _frames(3000)]
+    asm = RawAssembler(make_decoder("acc_gyro"), nominal_rate_hz=RATE)
+    t0 = 10**18
+    live = [asm.push(line, t0 + k * 5_000_000) for k, line in enumerate(lines[:400])]
+    stalled = t0 + 399 * 5_000_000 + 1_000_000_000  # 1 s without a byte, then the 200 it held in one read
+    backlog = asm.push(b"".join(lines[400:600]), stalled)
+    assert len(backlog) == 200 and not np.any(backlog["flags"] & GAP)
+    assert np.all(np.diff(backlog["t_host_ns"]) == 5_000_000) and backlog["t_host_ns"][-1] == stalled
+    burst = asm.push(b"".join(lines[600:3000]), stalled + 1_000_000_000)  # 2400 where 1 s holds 200
+    assert len(burst) == 200 and burst["flags"][0] & GAP and not np.any(burst["flags"][1:] & GAP)
+    assert burst["t_host_ns"][-1] == stalled + 1_000_000_000
+    counters = asm.counters()
+    assert counters["timeline_burst"] == 1 and counters["timeline_burst_dropped"] == 2200
+    out = np.concatenate(live + [backlog, burst])
+    assert np.all(np.diff(out["t_sensor_ns"]) > 0) and np.all(np.diff(out["t_host_ns"]) > 0)
+    np.testing.assert_array_equal(burst["counts"][:, :5], [f.counts for f in _frames(3000)[2800:]])  # the newest
+
+
 def _pty_at(link):
     master, slave = os.openpty()
     tty.setraw(slave)
@@ -127,6 +148,29 @@ def test_link_waits_for_the_port_reconnects_after_an_unplug_and_stops_promptly(t
     stop.set()
     t0 = time.monotonic()
     assert slow.read(stop) is None and time.monotonic() - t0 < 0.5
+
+
+class _Pieces:
+    """A port holding a backlog that it hands over a piece at a time, as a tty does (4 KB)."""
+
+    def __init__(self, data: bytes, piece: int):
+        self.data, self.piece = data, piece
+
+    @property
+    def in_waiting(self) -> int:
+        return min(len(self.data), self.piece)
+
+    def read(self, n: int) -> bytes:
+        out, self.data = self.data[:n], self.data[n:]
+        return out
+
+
+def test_link_takes_all_that_is_waiting_in_one_read_up_to_max_chunk():
+    backlog = bytes(range(256)) * 400  # 100 KB
+    sl = SerialLink("/dev/null", 115200)
+    sl._serial = _Pieces(backlog, 4095)
+    stop = threading.Event()
+    assert sl.read(stop) == backlog[:MAX_CHUNK] and sl.read(stop) == backlog[MAX_CHUNK:]
 
 
 def test_source_reads_a_pyserial_url(tmp_path):

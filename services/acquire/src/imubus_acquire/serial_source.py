@@ -23,7 +23,7 @@ from .timing import Timeline
 
 READ_TIMEOUT_S = 0.05  # longest a read blocks, so a stop request is seen promptly
 BACKOFF_S = (0.1, 2.0)  # first and longest wait between attempts to reopen the port
-MAX_CHUNK = 1 << 16  # bytes taken in one read
+MAX_CHUNK = 1 << 16  # bytes taken in one read, at most
 _REMIND_EVERY_S = 10.0  # a port that stays away is mentioned again this often
 _SLOTS = messages.RAW["counts"].shape[0]
 _I32 = (-(1 << 31), (1 << 31) - 1)
@@ -75,10 +75,10 @@ class SerialLink:
             return None
         try:
             data = self._serial.read(1)  # waits up to the read timeout for the first byte
-            if data:
-                waiting = self._serial.in_waiting
-                if waiting:
-                    data += self._serial.read(min(waiting, MAX_CHUNK))
+            # A tty hands a backlog over 4 KB at a time: take all that is waiting, so the samples of
+            # one flush reach the timeline as one read and are placed back from its arrival.
+            while data and len(data) < MAX_CHUNK and (waiting := self._serial.in_waiting):
+                data += self._serial.read(min(waiting, MAX_CHUNK - len(data)))
             return data
         except (serial.SerialException, OSError) as e:
             # pyserial on Linux: an unplugged device (or a closed pty) reads as "ready but no data"
@@ -191,8 +191,9 @@ class RawAssembler:
                                      seq_modulo=self.decoder.seq_modulo)
         name = self.format_name
         times, counts, flags = [], [], []
-        for frame in frames:
-            stamp = self.timeline.push(frame.device_time_us, frame.seq, arrival_ns)
+        for i, frame in enumerate(frames):
+            # How many follow it in this read: without device time, that says when it was due.
+            stamp = self.timeline.push(frame.device_time_us, frame.seq, arrival_ns, len(frames) - 1 - i)
             if stamp is None:
                 continue  # the timeline counts why
             values = frame.counts[:_SLOTS]
