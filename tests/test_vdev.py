@@ -155,6 +155,51 @@ def test_baud_limit_paces_bytes_like_a_uart(tmp_path):
     assert len(frames) > 0.7 * 1920 / 23
 
 
+def _reads_for(port: serial.Serial, seconds: float) -> list[tuple[float, bytes]]:
+    """Each read's bytes with when it returned (monotonic s)."""
+    reads = []
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        chunk = port.read(1)
+        if chunk:
+            reads.append((time.monotonic(), chunk + port.read(port.in_waiting)))
+    return reads
+
+
+def test_a_stall_holds_the_output_then_flushes_it_with_the_extra_samples(tmp_path):
+    device = _device(tmp_path, stall_every_s=0.4, stall_for_s=0.5, stall_extra=150)
+    with Running(device):
+        port = serial.serial_for_url(str(tmp_path / "imu"), 115200, timeout=0.05)
+        reads = _reads_for(port, 1.6)
+        port.close()
+    times = np.array([t for t, _ in reads])
+    pause = int(np.argmax(np.diff(times)))
+    assert np.diff(times)[pause] > 0.4  # nothing came while it stalled ...
+    dec = make_decoder("frame")
+    before = dec.feed(b"".join(data for _, data in reads[:pause + 1]))
+    flushed = dec.feed(b"".join(data for t, data in reads[pause + 1:] if t < times[pause + 1] + 0.02))
+    assert len(flushed) >= 0.5 * 200 * 0.8 + 150  # ... then the stall's samples and 150 more at once
+    frames = before + flushed + dec.feed(b"".join(data for t, data in reads if t >= times[pause + 1] + 0.02))
+    assert np.all(np.diff([f.seq for f in frames]) == 1)  # held back, none lost
+    assert np.all(np.diff([f.device_time_us for f in frames]) == 5000)
+    stats = device.stats()
+    assert stats["stalls"] >= 1 and stats["held_bytes"] >= len(flushed) * 23 and "overflow" not in stats
+
+
+@pytest.mark.parametrize("fmt", ["acc_gyro", "csv"])
+def test_a_device_without_a_clock_sends_no_time(tmp_path, fmt):
+    columns = vdev.CSV_COLUMNS_NO_CLOCK if fmt == "csv" else None
+    samples = vdev.SimSamples(200.0, 3, False)
+    device = vdev.VirtualDevice(samples, make_encoder(fmt, columns=columns), tmp_path / "imu", vdev.Faults(),
+                                clock=False)
+    with Running(device):
+        port = serial.serial_for_url(str(tmp_path / "imu"), 115200, timeout=0.05)
+        data = _read_for(port, 0.3)
+        port.close()
+    frames = make_decoder(fmt, **({"columns": columns} if columns else {})).feed(data)
+    assert len(frames) > 30 and all(f.device_time_us is None for f in frames)
+
+
 def test_recording_replays_its_counts_and_times(tmp_path):
     path = tmp_path / "raw.csv"
     record_csv(Simulator(100.0, 1), path, 0.5)
@@ -181,3 +226,6 @@ def test_command_line_prints_the_port_and_its_stats(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "imubus_acquire.vdev", "--format", "frame", "--link", str(regular),
                            "--duration", "0.1"], capture_output=True, text=True, timeout=20)
     assert proc.returncode == 2 and "not a symlink" in proc.stderr and regular.read_text() == "x"
+    proc = subprocess.run([sys.executable, "-m", "imubus_acquire.vdev", "--format", "frame", "--no-clock",
+                           "--link", str(link)], capture_output=True, text=True, timeout=20)
+    assert proc.returncode == 2 and "--no-clock needs" in proc.stderr and not link.exists()

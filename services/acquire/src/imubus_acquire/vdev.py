@@ -4,7 +4,8 @@ It writes the simulator's samples (or a recording's) in any wire format to the m
 a pty and points a stable symlink at the slave side, so a reader opens one path and finds the
 device again after each simulated unplug. Writes never block: when the reader falls behind and
 the pty's buffer is full, whole samples are dropped and counted, as a real device's full
-transmit buffer would.
+transmit buffer would. Its output can also stall (held back, then flushed in one write, with more
+samples than the stall lasted if asked), and it can be a device without a clock.
 """
 
 import argparse
@@ -35,6 +36,8 @@ from .sim import Simulator
 
 DEFAULT_LINK = "/tmp/imubus-vdev"
 CSV_COLUMNS = "ax,ay,az,gx,gy,t_us"  # the csv format it writes: the board's five counts, then micros()
+CSV_COLUMNS_NO_CLOCK = "ax,ay,az,gx,gy"  # ... and without a clock
+NO_CLOCK_FORMATS = ("acc_gyro", "csv")  # the formats whose time field is optional
 RECORDING_COLUMNS = ["t", "AdcRx", "AdcRy", "AdcRz", "AdcGyroXZ", "AdcGyroYZ"]
 BLOCK_S = 0.1  # samples are simulated this much at a time, then sent on their schedule
 UART_BUFFER = 256  # bytes a baud-limited device can queue before it drops a sample
@@ -172,6 +175,11 @@ class Pty:
             self._out += data[n:]
         return True
 
+    def send_all(self, data: bytes) -> None:
+        """Write bytes that must all go (a flushed buffer): what the pty does not take now goes later."""
+        self._out += data
+        self.flush()
+
     def flush(self) -> bool:
         """Write what is left of a partly written sample; True once nothing is left."""
         if self._out:
@@ -238,7 +246,8 @@ class VirtualDevice:
 
     def __init__(self, samples, encoder: Encoder, link: Path, faults: Faults, uart: Uart | None = None,
                  disconnect_every_s: float | None = None, disconnect_for_s: float = 1.0,
-                 restart_on_replug: bool = False, clock_start_us: int = 0):
+                 restart_on_replug: bool = False, clock_start_us: int = 0, stall_every_s: float | None = None,
+                 stall_for_s: float = 1.0, stall_extra: int = 0, clock: bool = True):
         self.samples = samples
         self.encoder = encoder
         self.link = link
@@ -248,6 +257,10 @@ class VirtualDevice:
         self.disconnect_for_s = disconnect_for_s
         self.restart_on_replug = restart_on_replug
         self.clock_start_us = clock_start_us
+        self.stall_every_s = stall_every_s
+        self.stall_for_s = stall_for_s
+        self.stall_extra = stall_extra
+        self.clock = clock
         self.counts: Counter[str] = Counter()
         self.pty: Pty | None = None
         self._seq_base = 0  # seq and clock restart here when the device reboots on a replug
@@ -255,17 +268,20 @@ class VirtualDevice:
         self._next_t_s = 0.0  # roughly when the next sample falls, s of device time
         self._index = 0
         self._next_heartbeat_s = 0.0
+        self._block: tuple[np.ndarray, list] = (np.zeros(0), [])  # simulated samples not sent yet ...
+        self._k = 0  # ... from this one
+        self._held: bytearray | None = None  # the output held back while it stalls
 
     def run(self, stop: threading.Event, duration_s: float | None = None, on_plug=None) -> None:
         """Send until stop is set or duration_s has passed; on_plug(path) is called after each plug-in."""
         rate = self.samples.rate_hz
-        block = max(1, int(rate * BLOCK_S))
         start = time.monotonic()
         end = math.inf if duration_s is None else start + duration_s
         self._plug(on_plug)
-        times, counts, k = np.zeros(0), [], 0
         next_unplug = start + self.disconnect_every_s if self.disconnect_every_s else math.inf
         replug_at = math.inf
+        next_stall = start + self.stall_every_s if self.stall_every_s else math.inf
+        release_at = math.inf
         try:
             while not stop.is_set():
                 now = time.monotonic()
@@ -279,23 +295,39 @@ class VirtualDevice:
                         self._seq_base, self._t_base_s = self._index, self._next_t_s
                     self._plug(on_plug)
                     replug_at, next_unplug = math.inf, now + self.disconnect_every_s
+                if now >= next_stall:
+                    self._held = bytearray()
+                    self.counts["stalls"] += 1
+                    release_at, next_stall = now + self.stall_for_s, math.inf
                 # Every sample whose time has come goes now; a late wake-up sends a burst, as USB does.
                 due = int((now - start) * rate) + 1
                 while self._index < due:
-                    if k == len(times):
-                        times, counts, k = *self.samples.block(block), 0
-                    self._emit(float(times[k]), counts[k])
-                    k += 1
+                    self._emit_next()
+                if now >= release_at:
+                    for _ in range(self.stall_extra):
+                        self._emit_next()
+                    start -= self.stall_extra / rate  # its sample clock runs that far ahead from now on
+                    self._release()
+                    release_at, next_stall = math.inf, now + self.stall_every_s
                 self._pump()
                 wake = start + self._index / rate
                 if self.uart is not None:
                     wake = min(wake, time.monotonic() + self.uart.next_byte_s())
-                stop.wait(max(0.0, min(wake, end, next_unplug, replug_at) - time.monotonic()))
+                stop.wait(max(0.0, min(wake, end, next_unplug, replug_at, next_stall, release_at) - time.monotonic()))
+            self._release()
             self._drain()
         finally:
             if self.pty is not None:
                 self.pty.close()
                 self.pty = None
+
+    def _emit_next(self) -> None:
+        """Encode and send the next simulated sample."""
+        if self._k == len(self._block[0]):
+            self._block, self._k = self.samples.block(max(1, int(self.samples.rate_hz * BLOCK_S))), 0
+        times, counts = self._block
+        self._emit(float(times[self._k]), counts[self._k])
+        self._k += 1
 
     def _emit(self, t_s: float, counts: tuple[int, ...]) -> None:
         seq = self._index - self._seq_base
@@ -304,7 +336,7 @@ class VirtualDevice:
         if self.pty is None:
             self.counts["unplugged"] += 1  # the device runs on, but nobody hears it
             return
-        t_us = self.clock_start_us + int(round((t_s - self._t_base_s) * 1e6))
+        t_us = self.clock_start_us + int(round((t_s - self._t_base_s) * 1e6)) if self.clock else None
         heartbeat = getattr(self.encoder, "heartbeat", None)
         if heartbeat is None:
             data = self.encoder.encode(Frame(counts, t_us, seq))
@@ -320,10 +352,24 @@ class VirtualDevice:
         if self.uart is not None:
             self.counts["sent" if self.uart.queue(data) else "uart_overflow"] += 1
             return
-        if self.pty.send(data):
+        if self._held is not None:
+            self._held += data
+            self.counts["sent"] += 1
+        elif self.pty.send(data):
             self.counts["sent"] += 1
         else:
             self.counts["overflow"] += 1
+
+    def _release(self) -> None:
+        """End a stall: what was held goes to the pty in one write (the rest as the reader takes it)."""
+        held, self._held = self._held, None
+        if not held:
+            return
+        if self.pty is None:
+            self.counts["held_bytes_unplugged"] += len(held)  # unplugged while stalled: the buffer went too
+            return
+        self.pty.send_all(bytes(held))
+        self.counts["held_bytes"] += len(held)
 
     def _pump(self) -> None:
         """Move bytes on: the UART's due bytes to the pty, or what is left of a partly written sample."""
@@ -333,7 +379,9 @@ class VirtualDevice:
             self.pty.flush()
             return
         data = self.uart.due()
-        if data and not self.pty.send(data):
+        if data and self._held is not None:
+            self._held += data  # the UART's bytes are held on the way to the host
+        elif data and not self.pty.send(data):
             self.counts["overflow_bytes"] += len(data)
 
     def _plug(self, on_plug) -> None:
@@ -431,6 +479,17 @@ def build_parser() -> argparse.ArgumentParser:
                         "(from --clock-start-us and 0)")
     p.add_argument("--clock-start-us", type=_non_negative_int, default=0, metavar="US",
                    help="the device clock (micros()) at the first sample; near 4294967296 it tests the wrap")
+    p.add_argument("--no-clock", action="store_true",
+                   help="a device without a clock: lines carry no t_us (acc_gyro, csv); the reader has only "
+                        "the arrivals to time them by")
+    p.add_argument("--stall-every", type=_positive, metavar="S",
+                   help="hold the output back after every S seconds of sending (the device samples on into "
+                        "its buffer), then flush it in one write")
+    p.add_argument("--stall-for", type=_positive, default=1.0, metavar="S", help="how long each stall lasts")
+    p.add_argument("--stall-extra", type=_non_negative_int, default=0, metavar="N",
+                   help="each flush also carries N samples more than the stall held, sent at once (a buffer "
+                        "dumped: more samples than the elapsed time holds); the sample clock runs N periods "
+                        "ahead from then on")
     p.add_argument("--seed", type=int, default=0, help="seed of the simulation and of the faults")
     p.add_argument("--duration", type=_positive, metavar="S", help="stop after S seconds; without it, run until SIGINT")
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"], help="log level")
@@ -445,18 +504,24 @@ def main(argv: list[str] | None = None) -> int:
     if link.exists() and not link.is_symlink():
         print(f"imubus-vdev: {link} exists and is not a symlink; choose another --link", file=sys.stderr)
         return 2
+    if args.no_clock and args.format not in NO_CLOCK_FORMATS:
+        print(f"imubus-vdev: --no-clock needs a format whose time is optional ({', '.join(NO_CLOCK_FORMATS)}), "
+              f"not {args.format}", file=sys.stderr)
+        return 2
     si = args.format == "mavlink"
     try:
         samples = RecordingSamples(args.from_csv, si) if args.from_csv else SimSamples(args.rate, args.seed, si)
     except csvio.CsvError as e:
         print(f"imubus-vdev: {e}", file=sys.stderr)
         return 2
-    encoder = make_encoder(args.format, columns=CSV_COLUMNS if args.format == "csv" else None)
+    columns = (CSV_COLUMNS_NO_CLOCK if args.no_clock else CSV_COLUMNS) if args.format == "csv" else None
+    encoder = make_encoder(args.format, columns=columns)
     device = VirtualDevice(samples, encoder, link,
                            Faults(args.drop, args.garbage, args.corrupt, args.seed),
                            Uart(args.baud_limit) if args.baud_limit else None,
                            args.disconnect_every, args.disconnect_for, args.restart_on_replug,
-                           args.clock_start_us)
+                           args.clock_start_us, args.stall_every, args.stall_for, args.stall_extra,
+                           not args.no_clock)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -468,7 +533,7 @@ def main(argv: list[str] | None = None) -> int:
             announced.append(path)
 
     log.info("%s at %g Hz on %s%s", args.format, samples.rate_hz, link,
-             f" (columns {CSV_COLUMNS})" if args.format == "csv" else "")
+             f" (columns {columns})" if args.format == "csv" else "")
     try:
         device.run(stop, args.duration, on_plug)
     except OSError as e:
