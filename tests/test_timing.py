@@ -449,7 +449,7 @@ def test_without_device_time_a_burst_drained_over_many_reads():
     before = bursty(HOST0 + np.arange(20 * 200) * 5e6, 41)
     release = before[-1] + 1e9
     sent = release + np.arange(20_000 + 200 + 10 * 200) / 2400 * 1e9  # 2400 lines/s: 12 x the rate
-    drained = np.ceil((sent - release) / 1e7) * 1e7 + release  # each read takes what came in 10 ms
+    drained = (np.floor((sent - release) / 1e7) + 1) * 1e7 + release  # each read takes what came in 10 ms
     after = bursty(sent[-1] + np.arange(1, 20 * 200) * 5e6, 42)
     arrival = np.maximum.accumulate(np.r_[before, drained, after]).astype(np.int64)
     tl = Timeline(nominal_rate_hz=200)
@@ -457,8 +457,10 @@ def test_without_device_time_a_burst_drained_over_many_reads():
     kept = np.array([s is not None for s in stamps])
     t_sensor, host, gap, _ = arrays(stamps)
     check_host_times(host, arrival[kept])
-    assert tl.errors["burst"] == 1 and tl.errors["burst_dropped"] == (~kept).sum() > 20_000
-    assert gap[np.searchsorted(np.flatnonzero(kept), len(before))]  # the first kept after drops says so
+    assert set(tl.errors) == {"burst", "burst_dropped"} and tl.errors["burst_dropped"] == (~kept).sum() > 20_000
+    assert tl.errors["burst"] == gap.sum() > 1  # a burst in each read of the drain, each one gap ...
+    after_drop = ~kept[np.flatnonzero(kept) - 1]
+    assert np.array_equal(gap, after_drop)  # ... on the first sample kept after the dropped ones
     # Each read keeps what the 10 ms since the last can hold; the clock mapping learns nothing from it.
     end = np.searchsorted(np.flatnonzero(kept), len(before) + len(drained))
     assert (arrival[kept] - host)[end:].max() < 100_000_000

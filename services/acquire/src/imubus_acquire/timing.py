@@ -33,8 +33,9 @@ Dropped samples return None and count their reason in `errors`; so do the events
   time_gap          device time skipped more than 1.5 periods, no seq to count (lost estimated)
   silence           neither time nor seq, and no sample due for SILENCE_PERIODS periods (>= SILENCE_MIN_NS)
                     before a short read, or a backlog that left the timeline that far behind
-  burst             without device time, more samples came than the time since the last one holds
-  burst_dropped     ... and this many of the oldest of them were dropped (the next one kept: a gap)
+  burst             without device time, more samples came than the time since the last one holds:
+                    the oldest were dropped, and the next one kept is flagged a gap
+  burst_dropped     the samples so dropped
 A new segment continues t_sensor_ns one period after the last sample (it stays monotonic) and
 re-fits the offset, keeping the drift.
 """
@@ -427,8 +428,8 @@ class Timeline:
 
     def _burst_excess(self, seq: int | None) -> None:
         """Drop a sample that the time since the last one cannot hold; the next one kept is flagged a gap."""
-        if not self._bursting:
-            self.errors["burst"] += 1
+        if not self._burst:
+            self.errors["burst"] += 1  # once per run of dropped samples: once per gap flagged
         self._burst = self._bursting = True
         self.errors["burst_dropped"] += 1
         if seq is not None:
