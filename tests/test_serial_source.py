@@ -294,6 +294,12 @@ def rigs(tmp_path_factory):
     rigs["text_faults"] = Rig(rv, tmp, "text_faults", ["--format", "acc_gyro", "--garbage", "0.05", "--drop",
                                                        "0.03", "--corrupt", "0.03"], ["--format", "acc_gyro"])
     rigs["absent"] = Rig(rv, tmp, "absent", [], ["--format", "auto"])
+    # A device without a clock whose output stalls for 0.5 s every 1.2 s: what it held back, and then
+    # also 2000 samples more than the stall lasted (10 s of them at 200 Hz).
+    no_clock = ["--format", "acc_gyro", "--no-clock", "--stall-every", "1.2", "--stall-for", "0.5"]
+    rigs["stall"] = Rig(rv, tmp, "stall", no_clock, ["--format", "acc_gyro", "--nominal-rate", f"{RATE:g}"])
+    rigs["burst"] = Rig(rv, tmp, "burst", [*no_clock, "--stall-extra", "2000"],
+                        ["--format", "acc_gyro", "--nominal-rate", f"{RATE:g}"])
     for rig in rigs.values():
         rig.start_acquire()
     # The replug rig's port appears only once its reader has said it is waiting for it.
@@ -408,6 +414,57 @@ def test_injected_faults_are_counted_not_fatal(rigs, name, expected):
     assert np.any(records["flags"] & GAP)
     assert np.all(np.diff(records["t_sensor_ns"]) > 0)
     assert np.all((records["counts"][:, :5] >= 0) & (records["counts"][:, :5] <= 1023))
+    rig.stop()
+
+
+def _after_stalls(rig, n, counter):
+    """The status once counter reached n, and the records (arrivals, read sizes) it covers."""
+    status = wait_until(lambda: rig.status(lambda s: s["counters"].get(counter, 0) >= n), 20,
+                        what=f"{counter} >= {n}")
+    published = status["counters"]["samples_published"]
+    wait_until(lambda: len(rig.records()[0]) >= published, 5, what="the samples the status covers")
+    records, arrivals = rig.records()
+    with rig.lock:
+        sizes = np.array([len(b) for b in rig.batches])
+    sizes = sizes[np.cumsum(sizes) <= published]
+    return status, records[:published], arrivals[:published], sizes
+
+
+def test_a_stalled_device_without_a_clock_keeps_its_backlog_on_time(rigs):
+    """What a 0.5 s stall held back comes in one read: each sample a period back from the next."""
+    rig = rigs["stall"]
+    wait_until(lambda: sum(len(b) > 50 for b in rig.batches) >= 2, 20, what="two flushes after a stall")
+    status, records, arrivals, sizes = _after_stalls(rig, 1, "samples_published")
+    lag = arrivals - records["t_host_ns"]
+    assert np.all(lag >= 0) and np.all(np.diff(records["t_host_ns"]) > 0)
+    assert np.all(np.diff(records["t_sensor_ns"]) > 0)
+    assert not np.any(records["flags"] & GAP), "nothing was lost"
+    for end, size in zip(np.cumsum(sizes), sizes):
+        if size > 50:  # a flush: spread back over the stall at the period (and what drift is fitted) ...
+            steps = np.diff(records["t_host_ns"][end - size:end]) * RATE / 1e9
+            assert np.all((steps > 0.95) & (steps < 1.05))
+            assert lag[end - 1] < 100e6  # ... the last of it, at its arrival, not piled onto it
+    counters = status["counters"]
+    assert not any(k.startswith("timeline_") and v for k, v in counters.items()), counters
+    rig.stop()
+
+
+def test_a_device_without_a_clock_flushing_more_than_its_stall_stays_on_the_wall_clock(rigs):
+    """2000 samples more than the stall held, at once: the excess goes, counted, and time stays live."""
+    rig = rigs["burst"]
+    status, records, arrivals, sizes = _after_stalls(rig, 2, "timeline_burst")
+    t_sensor, t_host = records["t_sensor_ns"], records["t_host_ns"]
+    lag = arrivals - t_host
+    assert np.all(lag >= 0) and np.all(np.diff(t_host) > 0) and np.all(np.diff(t_sensor) > 0)
+    # Sensor time does not run ahead: 2000 samples an even timeline would have put 10 s on, per stall.
+    assert abs((t_sensor[-1] - t_sensor[0]) - (t_host[-1] - t_host[0])) < 0.2e9
+    # The excess is counted, each burst flags the first sample kept after it, and live reads are live.
+    counters = status["counters"]
+    assert counters["timeline_burst_dropped"] >= 2 * 1900 and "timeline_silence" not in counters
+    assert np.count_nonzero(records["flags"] & GAP) == counters["timeline_burst"]
+    first = np.cumsum(sizes) - sizes
+    live = np.concatenate([np.arange(i, i + n) for i, n in zip(first, sizes) if n <= 10])
+    assert lag[live].max() < 100e6
     rig.stop()
 
 
