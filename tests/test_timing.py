@@ -417,6 +417,23 @@ def test_without_device_time_a_burst_beyond_the_elapsed_time_drops_its_oldest(no
     assert tl.rate_hz == pytest.approx(200, rel=5e-3) and abs(tl.drift_ppm) < 5000
 
 
+def test_without_device_time_a_burst_with_seq_counts_only_what_seq_says_is_lost():
+    """A csv device numbering its lines: the burst's dropped samples are no loss, its skipped seqs are."""
+    arrival, start = flushed(1.0, 50_200)
+    seqs = np.arange(len(arrival))
+    keep = np.ones(len(arrival), bool)
+    keep[start + 100:start + 103] = False  # 3 lost among the oldest of the burst, dropped anyway
+    keep[start + 50_300:start + 50_302] = False  # 2 lost among the live samples after it
+    tl = Timeline(nominal_rate_hz=200, seq_modulo=65536)
+    stamps = [tl.push(None, int(q) % 65536, int(a), int(n))
+              for q, a, n in zip(seqs[keep], arrival[keep], queued(arrival[keep]))]
+    kept = np.array([st is not None for st in stamps])
+    _, host, gap, lost = arrays(stamps)
+    check_host_times(host, arrival[keep][kept])
+    assert tl.errors == {"burst": 1, "burst_dropped": (~kept).sum(), "seq_gap": 2} and tl.lost_total == 5
+    assert gap.sum() == 2 and lost.sum() == 5  # the first kept after the burst, the sample after the loss
+
+
 @pytest.mark.parametrize("read_max", [None, 195])  # one read, or the pieces a tty hands it over in
 def test_without_device_time_a_backlog_the_stall_holds_keeps_its_times(read_max):
     """250 s stalled, the 50 000 samples held back flushed at once: each gets its period back in time."""

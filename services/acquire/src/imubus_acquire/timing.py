@@ -268,7 +268,8 @@ class Timeline:
         self._lead_at = 0  # ... as of this due time (it leaks at MAX_DRIFT)
         self._bursting = False  # a burst's excess was dropped, and the lead has not leaked away since
         self._behind = False  # a backlog continued the timeline across a pause, and it has not caught up
-        self._burst = False  # samples were dropped as a burst's excess since the last one kept
+        self._burst = False  # samples were dropped as a burst's excess since the last one kept ...
+        self._burst_lost = 0  # ... and their seq said this many more were missing
 
     # -- reported estimates -------------------------------------------------------------------------
     @property
@@ -363,7 +364,7 @@ class Timeline:
         if lead > allowance:
             # More samples came than their period allows since the last one: a burst, whose oldest go.
             self._lead, self._lead_at = float(BURST_NS), due_ns
-            return self._burst_excess(seq)
+            return self._burst_excess(seq, slots - 1)
         if seq is None and new_read and self._silence(lead, due_ns, queued, host_period):
             self.errors["silence"] += 1
             x = self._start(self._x + round(self._p_seg), None, arrival_ns)
@@ -426,12 +427,18 @@ class Timeline:
             self.errors["seq_gap"] += 1
         return self._accept(self._advance(slots, arrival_ns), None, seq, arrival_ns, lost > 0, lost)
 
-    def _burst_excess(self, seq: int | None) -> None:
-        """Drop a sample that the time since the last one cannot hold; the next one kept is flagged a gap."""
+    def _burst_excess(self, seq: int | None, lost: int) -> None:
+        """Drop a sample that the time since the last one cannot hold; the next one kept is flagged a gap.
+
+        lost: samples its seq says are missing before it; the next one kept carries them.
+        """
         if not self._burst:
             self.errors["burst"] += 1  # once per run of dropped samples: once per gap flagged
         self._burst = self._bursting = True
         self.errors["burst_dropped"] += 1
+        if lost:
+            self.errors["seq_gap"] += 1
+            self._burst_lost += lost
         if seq is not None:
             self._last_seq = seq  # it did come: the next seq is no loss
         return None
@@ -548,9 +555,10 @@ class Timeline:
         self._last_due = due
         self._back_streak = 0
         self.samples += 1
-        self.lost_total += lost
         if self._burst:
             gap, self._burst = True, False
+            lost, self._burst_lost = lost + self._burst_lost, 0
+        self.lost_total += lost
         if self._y_ref is None:
             self._y_ref = due - x
         env = self._env
