@@ -50,6 +50,26 @@ def run(tl: Timeline, devs, seqs, arrivals):
             for d, s, a in zip(devs, seqs, arrivals)]
 
 
+def queued(arrivals, read_max: int | None = None) -> np.ndarray:
+    """How many samples follow each one in its read, as the serial source says: a read is the samples
+    sharing an arrival, cut into reads of at most read_max (a tty hands a backlog over in pieces)."""
+    arrivals = np.asarray(arrivals)
+    starts = np.r_[0, np.flatnonzero(np.diff(arrivals)) + 1]
+    ends = np.r_[starts[1:], len(arrivals)]
+    out = np.empty(len(arrivals), dtype=np.int64)
+    for a, b in zip(starts, ends):
+        size = read_max or b - a
+        for c in range(a, b, size):
+            d = min(c + size, b)
+            out[c:d] = np.arange(d - c)[::-1]
+    return out
+
+
+def run_reads(tl: Timeline, arrivals, read_max: int | None = None):
+    """Push samples without device time or seq, read by read as the serial source does; the stamps."""
+    return [tl.push(None, None, int(a), int(q)) for a, q in zip(arrivals, queued(arrivals, read_max))]
+
+
 def arrays(stamps):
     ok = [s for s in stamps if s is not None]
     return (np.array([s.t_sensor_ns for s in ok]), np.array([s.t_host_ns for s in ok]),
@@ -268,14 +288,47 @@ def test_host_clock_step_is_followed(step_ns):
     assert not any(s.gap for s in stamps) and not tl.errors
 
 
+def stalled(rate_hz: float, before_s: float, stall_s: float, after_s: float, drain_rate_hz: float | None,
+            seed: int = 17):
+    """Emission and arrival (host ns) of a stream whose output is held for stall_s, then flushed.
+
+    The samples held back arrive in one read (drain_rate_hz None) or drain at drain_rate_hz; the link
+    is first in, first out, so the samples emitted while the backlog drains arrive after it.
+    """
+    emit = HOST0 + np.arange(int(rate_hz * (before_s + stall_s + after_s))) * (1e9 / rate_hz)
+    arrival = bursty(emit, seed)
+    held = slice(int(rate_hz * before_s), int(rate_hz * (before_s + stall_s)))
+    release = emit[held.start] + stall_s * 1e9 + MIN_DELAY
+    n = held.stop - held.start
+    arrival[held] = release if drain_rate_hz is None else release + np.arange(n) * (1e9 / drain_rate_hz)
+    return emit, np.maximum.accumulate(arrival), held
+
+
+@pytest.mark.parametrize("drain_rate_hz", [None, 2000.0])  # flushed in one read, or drained at 10x the rate
+def test_device_time_backlog_after_a_stall_keeps_its_device_times(drain_rate_hz):
+    """250 s of samples held back, then delivered late: device time says when they were taken."""
+    emit, arrival, held = stalled(200, 20, 250, 60, drain_rate_hz)
+    tl = Timeline(time_wrap_us=WRAP)
+    stamps = run(tl, (emit - HOST0) // 1000, [None] * len(emit), arrival)
+    _, host, gap, _ = arrays(stamps)
+    check_host_times(host, arrival)
+    assert not gap.any() and not tl.errors
+    err = np.abs(host - (emit + MIN_DELAY))
+    # The backlog too: its late arrival is no new offset (what is left is 20 s of drift fit carried over 250 s).
+    assert err[10 * 200:].max() < 10_000_000
+    assert np.percentile(err[-20 * 200:], 99) < 1_000_000  # and the fit is as tight as before it
+    assert abs(tl.drift_ppm) < 10
+
+
 # -- no device time ----------------------------------------------------------------------------------
 
+@pytest.mark.parametrize("by_read", [False, True])  # told how many follow in the read, or not
 @pytest.mark.parametrize("nominal", [None, 98.0])  # no rate given, or one 2 % off
-def test_without_device_time_an_even_timeline(nominal):
+def test_without_device_time_an_even_timeline(nominal, by_read):
     true_rate = 100.0
     x, emit, arrival, _ = device_stream(true_rate, 40, 0, seed=11)
     tl = Timeline(nominal_rate_hz=nominal)
-    stamps = run(tl, [None] * len(x), [None] * len(x), arrival)
+    stamps = run_reads(tl, arrival) if by_read else run(tl, [None] * len(x), [None] * len(x), arrival)
     t_sensor, host, gap, _ = arrays(stamps)
     assert len(t_sensor) == len(x) and not gap.any() and not tl.errors
     steps = np.diff(t_sensor[0 if nominal else 300:])  # without a rate: fixed after a 2 s warm-up
@@ -311,6 +364,126 @@ def test_without_device_time_a_long_silence_resynchronises():
     assert np.abs(host[520:] - arrivals[520:]).max() < 10_000  # back on the arrivals (a steady link)
 
 
+@pytest.mark.parametrize("rate_hz", [205.0, 195.0])
+def test_without_device_time_a_rate_off_the_nominal_is_absorbed(rate_hz):
+    """The device really sends 205 (or 195) Hz where 200 was said: the drift fit takes it up, for good."""
+    emit = HOST0 + np.arange(int(rate_hz * 120)) * (1e9 / rate_hz)
+    arrival = bursty(emit, 31)
+    tl = Timeline(nominal_rate_hz=200)
+    _, host, gap, _ = arrays(run(tl, [None] * len(emit), [None] * len(emit), arrival))
+    assert len(host) == len(emit) and not gap.any() and not tl.errors
+    check_host_times(host, arrival)
+    err = np.abs(host - emit - MIN_DELAY)[int(10 * rate_hz):]
+    assert np.percentile(err, 99) < 2_000_000 and err[-int(60 * rate_hz):].max() < 5_000_000
+    assert tl.rate_hz == pytest.approx(rate_hz, rel=1e-4)
+
+
+def flushed(stall_s: float, held: int, after_s: float = 20.0, seed: int = 21):
+    """Arrivals of 20 s of a 200 Hz stream, then a stall after which `held` samples arrive in one read.
+
+    With held = 200·stall_s the backlog is what the stall held back; with more, it holds samples that
+    no elapsed time accounts for (a buffer flushed). Returns the arrivals and where the backlog starts.
+    """
+    before = bursty(HOST0 + np.arange(20 * 200) * 5e6, seed)
+    release = int(before[-1] + stall_s * 1e9)
+    after = bursty(release + np.arange(1, int(after_s * 200)) * 5e6, seed + 1)
+    return np.maximum.accumulate(np.r_[before, np.full(held, release), after]), len(before)
+
+
+@pytest.mark.parametrize("nominal", [200.0, None])
+def test_without_device_time_a_burst_beyond_the_elapsed_time_drops_its_oldest(nominal):
+    """50 000 samples more than a 1 s stall can hold, in one read: the even timeline would run 250 s ahead."""
+    arrival, start = flushed(1.0, 50_200)
+    tl = Timeline(nominal_rate_hz=nominal)
+    stamps = run_reads(tl, arrival[:start])
+    offset = tl.offset_ns
+    stamps += run_reads(tl, arrival[start:])
+    kept = np.array([s is not None for s in stamps])
+    t_sensor, host, gap, _ = arrays(stamps)
+    check_host_times(host, arrival[kept])
+    assert np.all(np.diff(t_sensor) > 0)
+    # The oldest go, counted; what the stall's second holds (the last 200 or so) stays, the first of it
+    # flagged GAP.
+    dropped = int((~kept).sum())
+    assert tl.errors == {"burst": 1, "burst_dropped": dropped} and abs(dropped - 50_000) <= 5
+    assert not kept[start:start + dropped].any() and kept[start + dropped:].all()
+    assert list(np.flatnonzero(gap)) == [start]
+    # The timeline stays on the wall clock: the host time of t_sensor 0 moves by the link's jitter only.
+    assert abs(tl.offset_ns - offset) < 20_000_000
+    # Back at the live edge from the burst's last sample on: as close to the arrivals as before it.
+    lag = arrival[kept] - host
+    live = start + 50_200 - dropped - 1
+    assert lag[live:].max() < 100_000_000 and np.median(lag[live:]) < np.median(lag[2000:start]) + 1_000_000
+    assert tl.rate_hz == pytest.approx(200, rel=5e-3) and abs(tl.drift_ppm) < 5000
+
+
+def test_without_device_time_a_burst_with_seq_counts_only_what_seq_says_is_lost():
+    """A csv device numbering its lines: the burst's dropped samples are no loss, its skipped seqs are."""
+    arrival, start = flushed(1.0, 50_200)
+    seqs = np.arange(len(arrival))
+    keep = np.ones(len(arrival), bool)
+    keep[start + 100:start + 103] = False  # 3 lost among the oldest of the burst, dropped anyway
+    keep[start + 50_300:start + 50_302] = False  # 2 lost among the live samples after it
+    tl = Timeline(nominal_rate_hz=200, seq_modulo=65536)
+    stamps = [tl.push(None, int(q) % 65536, int(a), int(n))
+              for q, a, n in zip(seqs[keep], arrival[keep], queued(arrival[keep]))]
+    kept = np.array([st is not None for st in stamps])
+    _, host, gap, lost = arrays(stamps)
+    check_host_times(host, arrival[keep][kept])
+    assert tl.errors == {"burst": 1, "burst_dropped": (~kept).sum(), "seq_gap": 2} and tl.lost_total == 5
+    assert gap.sum() == 2 and lost.sum() == 5  # the first kept after the burst, the sample after the loss
+
+
+@pytest.mark.parametrize("read_max", [None, 195])  # one read, or the pieces a tty hands it over in
+def test_without_device_time_a_backlog_the_stall_holds_keeps_its_times(read_max):
+    """250 s stalled, the 50 000 samples held back flushed at once: each gets its period back in time."""
+    arrival, start = flushed(250.0, 50_000)
+    tl = Timeline(nominal_rate_hz=200)
+    t_sensor, host, gap, _ = arrays(run_reads(tl, arrival, read_max))
+    assert len(host) == len(arrival) and not gap.any() and not tl.errors
+    check_host_times(host, arrival)
+    backlog = slice(start, start + 50_000)
+    assert np.abs(np.diff(host[backlog]) - 5_000_000).max() < 1_000  # the period, with the drift fitted
+    lag = arrival - host
+    assert lag[backlog.stop - 1] <= lag[2000:start].max()  # the last of it, as late as any live sample
+    assert np.diff(t_sensor).max() == 5_000_000
+
+
+def test_without_device_time_a_backlog_short_of_its_stall_is_a_silence_after_it():
+    """A 2 s stall of which only the first 100 samples were kept (a buffer full): gap on the next read."""
+    arrival, start = flushed(2.0, 100)
+    tl = Timeline(nominal_rate_hz=200)
+    stamps = run_reads(tl, arrival)
+    _, host, gap, _ = arrays(stamps)
+    check_host_times(host, arrival)
+    assert tl.errors == {"silence": 1} and list(np.flatnonzero(gap)) == [start + 100]
+    assert np.diff(host[start - 1:start + 100]).max() < 6_000_000  # the backlog follows on from before
+    assert (arrival - host)[start + 100:].max() < 100_000_000  # and then the timeline is live again
+
+
+def test_without_device_time_a_burst_drained_over_many_reads():
+    """A 1 s stall, then 20 000 samples too many drained over 10 s, read every 10 ms."""
+    before = bursty(HOST0 + np.arange(20 * 200) * 5e6, 41)
+    release = before[-1] + 1e9
+    sent = release + np.arange(20_000 + 200 + 10 * 200) / 2400 * 1e9  # 2400 lines/s: 12 x the rate
+    drained = (np.floor((sent - release) / 1e7) + 1) * 1e7 + release  # each read takes what came in 10 ms
+    after = bursty(sent[-1] + np.arange(1, 20 * 200) * 5e6, 42)
+    arrival = np.maximum.accumulate(np.r_[before, drained, after]).astype(np.int64)
+    tl = Timeline(nominal_rate_hz=200)
+    stamps = run_reads(tl, arrival)
+    kept = np.array([s is not None for s in stamps])
+    t_sensor, host, gap, _ = arrays(stamps)
+    check_host_times(host, arrival[kept])
+    assert set(tl.errors) == {"burst", "burst_dropped"} and tl.errors["burst_dropped"] == (~kept).sum() > 20_000
+    assert tl.errors["burst"] == gap.sum() > 1  # a burst in each read of the drain, each one gap ...
+    after_drop = ~kept[np.flatnonzero(kept) - 1]
+    assert np.array_equal(gap, after_drop)  # ... on the first sample kept after the dropped ones
+    # Each read keeps what the 10 ms since the last can hold; the clock mapping learns nothing from it.
+    end = np.searchsorted(np.flatnonzero(kept), len(before) + len(drained))
+    assert (arrival[kept] - host)[end:].max() < 100_000_000
+    assert abs(tl.drift_ppm) < 500 and tl.rate_hz == pytest.approx(200, rel=1e-3)
+
+
 # -- interface -------------------------------------------------------------------------------------------
 
 def test_stamp_and_estimates_before_any_sample():
@@ -326,6 +499,11 @@ def test_stamp_and_estimates_before_any_sample():
 def test_bad_configuration_is_refused(kwargs):
     with pytest.raises(ValueError):
         Timeline(**kwargs)
+
+
+def test_a_negative_queued_count_is_refused():
+    with pytest.raises(ValueError, match="queued"):
+        Timeline().push(None, None, 5_000, queued=-1)
 
 
 def test_push_is_cheap():
