@@ -4,6 +4,8 @@ The layout of an Imu message is fixed once its frame_id is, so a batch of sample
 numpy structured array whose rows are the serialised messages: no per-message Python.
 """
 
+import functools
+
 import numpy as np
 
 IMU = "sensor_msgs/msg/Imu"
@@ -22,6 +24,7 @@ CDR_LE = b"\x00\x01\x00\x00"  # encapsulation: plain CDR, little-endian
 UNKNOWN = -1.0  # a covariance whose first element is -1: that field is not provided (REP-145)
 
 
+@functools.lru_cache(maxsize=64)
 def imu_dtype(frame_id: str) -> np.dtype:
     """The CDR layout of one Imu message with this frame_id (offsets after the 4-byte encapsulation)."""
     name = frame_id.encode() + b"\0"
@@ -43,6 +46,13 @@ def encode_imu(frame_id: str, stamp_ns: np.ndarray, gyro=None, acc=None, q_wxyz=
 
     A field given as None is marked unknown (its covariance starts with -1) and left zero.
     """
+    rows = imu_rows(frame_id, stamp_ns, gyro, acc, q_wxyz)
+    raw, size = rows.tobytes(), rows.dtype.itemsize
+    return [raw[i:i + size] for i in range(0, len(rows) * size, size)]
+
+
+def imu_rows(frame_id: str, stamp_ns: np.ndarray, gyro=None, acc=None, q_wxyz=None) -> np.ndarray:
+    """The messages of encode_imu() as the rows of one structured array (each row one message's bytes)."""
     stamp_ns = np.asarray(stamp_ns, dtype=np.int64)
     n = len(stamp_ns)
     out = np.zeros(n, dtype=imu_dtype(frame_id))
@@ -56,6 +66,4 @@ def encode_imu(frame_id: str, stamp_ns: np.ndarray, gyro=None, acc=None, q_wxyz=
             out[f"{field}_cov"][:, 0] = UNKNOWN
         else:
             out[field] = value
-    raw = out.tobytes()
-    size = out.dtype.itemsize
-    return [raw[i:i + size] for i in range(0, n * size, size)]
+    return out
