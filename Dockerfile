@@ -1,6 +1,6 @@
 # syntax=docker/dockerfile:1
 # One image per imubus service, built from one file:
-#   docker build --target acquire -t imubus-acquire .    (likewise calibrate, fuse, viz)
+#   docker build --target acquire -t imubus-acquire .    (likewise calibrate, fuse, viz, record)
 # or all at once with `docker compose build`. Every target holds the contract library and its own
 # service package only (acquire, calibrate and fuse carry no rerun), runs as a non-root user and
 # needs no network at run time.
@@ -45,3 +45,12 @@ VOLUME ["/data"]
 USER imubus
 EXPOSE 9090 9876
 ENTRYPOINT ["imubus-viz"]
+
+FROM base AS record
+COPY services/record services/record
+RUN pip install -c constraints.txt ./services/record \
+ && mkdir -p /data && chown imubus:imubus /data
+# Recordings land here: mount a volume on it (docker run -v recordings:/data ... /data/run1.mcap).
+VOLUME ["/data"]
+USER imubus
+ENTRYPOINT ["imubus-record"]

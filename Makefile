@@ -2,7 +2,7 @@
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
-PACKAGES := libs/contract services/acquire services/calibrate services/fuse services/viz cli
+PACKAGES := libs/contract services/acquire services/calibrate services/fuse services/viz services/record cli
 STAMP := $(VENV)/.installed
 
 .PHONY: demo test bench clean

@@ -282,7 +282,7 @@ def test_base_stage_is_pinned_python_311_slim_with_the_contract(stages):
     assert any(w == "RUN" and "-c constraints.txt" in r for w, r in stages["base"]["lines"])
 
 
-@pytest.mark.parametrize("svc", SERVICES)
+@pytest.mark.parametrize("svc", [*SERVICES, "record"])  # record: an image, not in the compose file
 def test_target_installs_only_its_own_package(stages, svc):
     stage = stages[svc]
     assert stage["from"] == "base"
@@ -296,6 +296,6 @@ def test_target_installs_only_its_own_package(stages, svc):
 def test_only_viz_pulls_in_rerun():
     contract = tomllib.loads((ROOT / "libs" / "contract" / "pyproject.toml").read_text())
     assert not any("rerun" in d for d in contract["project"]["dependencies"])
-    for svc in SERVICES:
+    for svc in [*SERVICES, "record"]:
         deps = pyproject(svc)["project"]["dependencies"]
         assert any("rerun" in d for d in deps) == (svc == "viz"), svc
