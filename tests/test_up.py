@@ -29,6 +29,9 @@ UP = [sys.executable, "-m", "imubus", "up"]
     (["--viz", "save"], "viz: --mode save needs --rrd PATH"),
     (["--web-port", "0"], "argument --web-port: a port number lies in 1..65535, got 0"),
     (["--calibration", "/nonexistent.toml"], "calibrate: /nonexistent.toml: cannot read the calibration"),
+    (["--record", "/tmp/out.txt"], "record: /tmp/out.txt: a recording's name ends in .mcap"),
+    (["--record", "/nonexistent/out.mcap"], "record: /nonexistent/out.mcap: there is no directory /nonexistent"),
+    (["--compression", "lz4", "--max-size", "1000000"], "--compression, --max-size needs --record OUT.mcap"),
 ])
 def test_bad_arguments_are_refused_before_anything_starts(extra, needle):
     started = time.monotonic()
@@ -58,6 +61,16 @@ def test_children_get_their_own_defaults_and_only_what_was_given(monkeypatch):
                                 "--param", "vqf.tau_acc=2"]
     assert plan["calibrate"][:3] == ["--profile-option", "acc_range_g=4", "--skip-zero-rate"]
     up.check(up.plan(build_parser().parse_args(["up", "--rate", "500"])))  # what it passes on, they accept
+
+
+def test_the_recorder_is_a_consumer_started_first_and_stopped_last(tmp_path):
+    assert "record" not in _plan()
+    plan = up.plan(build_parser().parse_args(["up", "--record", str(tmp_path / "r.mcap"), "--max-duration", "60"]))
+    names = [name for name, _ in plan]
+    assert names[-1] == "record" and names[0] == "acquire"  # started in reverse order, acquire once it is alive
+    argv = dict(plan)["record"]
+    assert argv[:3] == ["--max-duration", "60.0", str(tmp_path / "r.mcap")]
+    up.check(plan)  # what it passes on, the recorder accepts
 
 
 def test_the_default_algorithm_is_the_recommended_one():

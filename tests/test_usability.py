@@ -15,12 +15,15 @@ from imubus_acquire import vdev
 from imubus_calibrate import cli as calibrate_cli
 from imubus_contract import csvio
 from imubus_fuse import cli as fuse_cli
+from imubus_record import service as record_cli
 from imubus_viz import service as viz_cli
 
 PARSERS = {"imubus-acquire": acquire_cli.build_parser, "imubus-calibrate": calibrate_cli.build_parser,
            "imubus-fuse": fuse_cli.build_parser, "imubus-viz": viz_cli.build_parser,
-           "imubus-vdev": vdev.build_parser,
+           "imubus-vdev": vdev.build_parser, "imubus-record": record_cli.build_parser,
            "imubus up": lambda: build_parser()._subparsers._group_actions[0].choices["up"],
+           "imubus record": lambda: build_parser()._subparsers._group_actions[0].choices["record"],
+           "imubus info": lambda: build_parser()._subparsers._group_actions[0].choices["info"],
            "imubus eval": lambda: build_parser()._subparsers._group_actions[0].choices["eval"]}
 
 
@@ -35,7 +38,8 @@ def test_help_names_each_default_once(name):
 
 def test_imubus_help_names_every_command():
     text = build_parser().format_help()
-    for command in ("imubus-acquire", "imubus-calibrate", "imubus-fuse", "imubus-viz", "imubus-vdev", "up", "eval"):
+    for command in ("imubus-acquire", "imubus-calibrate", "imubus-fuse", "imubus-viz", "imubus-record", "imubus-vdev",
+                    "up", "record", "info", "eval"):
         assert command in text
 
 

@@ -4,7 +4,9 @@ import sys
 
 from imubus_contract.service import ArgumentParser
 
-from . import evaluate, up
+from imubus_record import service as record
+
+from . import evaluate, info, up
 
 
 def build_parser() -> ArgumentParser:
@@ -12,12 +14,23 @@ def build_parser() -> ArgumentParser:
     parser = ArgumentParser(
         prog="imubus", description="A modular IMU attitude pipeline over Eclipse Zenoh.",
         epilog="Each service is also a command of its own: imubus-acquire, imubus-calibrate, "
-               "imubus-fuse, imubus-viz; imubus-vdev is a virtual serial IMU on a pseudo-terminal "
+               "imubus-fuse, imubus-viz, imubus-record; imubus-vdev is a virtual serial IMU on a pseudo-terminal "
                "(see their --help).")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=ArgumentParser)
     up.add_parser(commands)
+    _add_record(commands)
+    info.add_parser(commands)
     evaluate.add_parser(commands)
     return parser
+
+
+def _add_record(commands) -> None:
+    """`imubus record`: imubus-record itself (its own parser, checks and main), as a subcommand."""
+    own = record.build_parser()
+    p = commands.add_parser("record", parents=[own], add_help=False, description=own.description,
+                            formatter_class=own.formatter_class,
+                            help="record every key of a device into an MCAP file (as imubus-record)")
+    p.set_defaults(run=lambda args: record.start(args, p))
 
 
 def main(argv: list[str] | None = None) -> int:

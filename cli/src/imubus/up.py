@@ -1,10 +1,10 @@
-"""`imubus up`: run acquire -> calibrate -> fuse -> viz as supervised processes on one machine.
+"""`imubus up`: run acquire -> calibrate -> fuse -> viz (and record) as supervised processes on one machine.
 
 The supervisor holds the Zenoh rendezvous (a peer listening on loopback, multicast off); every
 service is a peer that connects to it, and gossip over those links lets the services reach each
 other directly. Services run in their own process groups so that Ctrl-C reaches only the
-supervisor, which then stops them in pipeline order (sources first, viz last, so the viewer and
-the .rrd file receive everything that was produced).
+supervisor, which then stops them in pipeline order (sources first, viz and the recorder last, so
+the viewer, the .rrd file and the recording receive everything that was produced).
 
 The options `up` passes on to a service are that service's own (the same argparse actions, so
 the same defaults, checks and help), and every child's command line is checked by the child's
@@ -31,16 +31,18 @@ from imubus_contract.messages import Kind
 from imubus_contract.service import (HelpFormatter, UsageError, add_device_argument, port_number, positive_float,
                                      raising_errors)
 from imubus_fuse import cli as fuse_cli
+from imubus_record import service as record_cli
 from imubus_viz import service as viz_cli
 
-SERVICES = ("acquire", "calibrate", "fuse", "viz")
-CLIS = {"acquire": acquire_cli, "calibrate": calibrate_cli, "fuse": fuse_cli, "viz": viz_cli}
+SERVICES = ("acquire", "calibrate", "fuse", "viz", "record")
+CLIS = {"acquire": acquire_cli, "calibrate": calibrate_cli, "fuse": fuse_cli, "viz": viz_cli, "record": record_cli}
 # The options of each service's own parser that `up` offers, by dest.
 PASSED_ON = {
     "acquire": ("source", "rate", "batch", "port", "baud", "format", "columns", "nominal_rate"),
     "calibrate": ("profile", "profile_option", "calibration", "calibration_dir", "skip_zero_rate"),
     "fuse": ("algorithm", "param"),
     "viz": ("web_port", "grpc_port"),
+    "record": ("compression", "max_duration", "max_size"),
 }
 DEFAULT_ZENOH_PORT = 7447
 START_TIMEOUT_S = 30.0  # a cold Python start of four processes on a small board takes a while
@@ -58,7 +60,8 @@ def add_parser(commands) -> None:
     """Register the `up` subcommand."""
     p = commands.add_parser(
         "up", help="run the whole pipeline (acquire, calibrate, fuse, viz) on this machine",
-        description="Start acquire, calibrate, fuse and viz as separate processes talking over Zenoh "
+        description="Start acquire, calibrate, fuse and viz (and, with --record, imubus-record) as separate "
+                    "processes talking over Zenoh "
                     "(peers on loopback, multicast off) and stop them all cleanly on Ctrl-C or after "
                     "--duration. The options of each group are the service's own: see its --help.",
         formatter_class=HelpFormatter)
@@ -75,6 +78,9 @@ def add_parser(commands) -> None:
                    help="the viewer, viz's --mode: auto = a local viewer where there is a display, else the "
                         "web viewer; save = only the --rrd file; none = no viz service")
     p.add_argument("--rrd", metavar="PATH", help="also save everything viz receives to this .rrd file")
+    p.add_argument("--record", metavar="OUT.mcap",
+                   help="also record every key of the device, from the first sample, into this MCAP file "
+                        "(imubus-record, a consumer like viz: acquire waits for it)")
     for name in SERVICES:
         group = p.add_argument_group(name, f"passed on to imubus-{name} (see imubus-{name} --help)")
         _borrow(group, CLIS[name].build_parser(), PASSED_ON[name])
@@ -96,19 +102,30 @@ def plan(args: argparse.Namespace, parser_of=lambda name: CLIS[name].build_parse
         mode="peer", connect=[f"tcp/127.0.0.1:{args.zenoh_port}"], listen=["tcp/127.0.0.1:0"])
     procs = []
     for name in SERVICES:
-        if name == "viz" and args.viz == "none":
+        if (name == "viz" and args.viz == "none") or (name == "record" and not args.record):
             continue
         actions = {a.dest: a for a in parser_of(name)._actions}
         argv = [word for dest in PASSED_ON[name] if getattr(args, dest) != actions[dest].default
                 for word in _to_argv(actions[dest], getattr(args, dest))]
         if name == "viz":
             argv += ["--mode", args.viz] + (["--rrd", os.path.abspath(args.rrd)] if args.rrd else [])
+        if name == "record":
+            argv.append(os.path.abspath(args.record))
         procs.append((name, argv + common))
     return procs
 
 
-def check(procs) -> None:
-    """Each child's command line through that service's own parser and configure(); UsageError naming it."""
+def check(procs, given: argparse.Namespace | None = None) -> None:
+    """Each child's command line through that service's own parser and configure(); UsageError naming it.
+
+    given (up's own arguments): the recorder's options need --record.
+    """
+    if given is not None and not given.record:
+        defaults = record_cli.build_parser()
+        needless = [f"--{dest.replace('_', '-')}" for dest in PASSED_ON["record"]
+                    if getattr(given, dest) != defaults.get_default(dest)]
+        if needless:
+            raise UsageError(f"{', '.join(needless)} needs --record OUT.mcap")
     for name, argv in procs:
         try:
             args = raising_errors(CLIS[name].build_parser()).parse_args(argv)
@@ -253,6 +270,8 @@ def _supervise(args, names: list[str], monitor: Monitor, stop: threading.Event, 
                   f"(zenoh rendezvous tcp/127.0.0.1:{args.zenoh_port}) after {now - started:.1f} s", flush=True)
             if args.rrd:
                 print(f"imubus up: recording to {os.path.abspath(args.rrd)}", flush=True)
+            if args.record:
+                print(f"imubus up: recording to {os.path.abspath(args.record)}", flush=True)
             print("imubus up: Ctrl-C stops everything", flush=True)
         elif not announced and now - started > START_TIMEOUT_S:
             missing = ", ".join(sorted(set(names) - monitor.alive))
@@ -276,7 +295,7 @@ def run(args: argparse.Namespace) -> int:
         stop.set()
     procs = plan(args)
     try:
-        check(procs)
+        check(procs, args)
     except UsageError as e:
         print(f"imubus up: error: {e}", file=sys.stderr)
         return 2
