@@ -22,6 +22,7 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python bench/latency.py --rate 200
 	$(BIN)/python bench/latency.py --rate 1000 --batch 10
+	$(BIN)/python bench/record.py
 
 clean:
 	rm -rf $(VENV) imubus-demo.rrd

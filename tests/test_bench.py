@@ -36,3 +36,16 @@ def test_latency_bench_short_run():
         assert 0 < float(p50) <= float(p99) <= float(peak), name
     assert re.search(r"^ratio\s+[\d.]+x\s+[\d.]+x", run.stdout, re.M)
     assert "unclean exit" not in run.stderr and "did not stop" not in run.stderr
+
+
+def test_record_bench_short_run():
+    run = subprocess.run([sys.executable, str(ROOT / "bench" / "record.py"), "--rates", "1000", "--seconds", "1",
+                          "--device", "benchrectest"], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr[-3000:]
+    rows = {m.group(1): m.groups()[1:] for m in re.finditer(
+        r"^\s+1000\s+(baseline|record)\s+(\d+)\s+([\d.]+)\s+([\d.]+)\s+(\d+)\s+(\d+)\s+(\S+)$", run.stdout, re.M)}
+    assert set(rows) == {"baseline", "record"}, run.stdout
+    for who, (samples, us, _, dropped, lost, _) in rows.items():
+        assert int(samples) == 1000 and float(us) > 0, who
+        assert int(dropped) == 0 and int(lost) == 0, who
+    assert re.search(r"^\s+1000\s+ratio\s+[\d.]+x", run.stdout, re.M)

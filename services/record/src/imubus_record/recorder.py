@@ -30,6 +30,8 @@ class Recorder:
         self.ask_calibration = ask_calibration
         self.calibration_key = keys.calibration(svc.device)
         self.calibrated_key = keys.calibrated(svc.device)
+        self.raw_key = keys.raw(svc.device)
+        self._synced = {"payloads_recorded": 0, "samples_recorded": 0}  # what the service's counters have
         self.by_key: Counter[str] = Counter()  # payloads per key
         self.samples_by_key: Counter[str] = Counter()  # records in the imubus payloads per key
         self.described: set[int] = set()  # calibration ids (bus_id) a recorded reply describes
@@ -65,12 +67,11 @@ class Recorder:
             writer.add_other(key, payload, arrival_ns, encoding)
             if _is_data_key(key):
                 self._undecodable(key, f"not an imubus payload (encoding {encoding})")
-        self.by_key[key] += 1
-        self.svc.count("payloads_recorded")
+        self.by_key[key] += 1  # the service's counters follow at sync_counters(): no lock per payload
         if records is not None and len(records):
             self.samples_by_key[key] += len(records)
-            self.svc.count("samples_recorded", len(records))
-            self.svc.observe_latency(records["t_host_ns"][-1:])
+            if key == self.raw_key:  # the latency of the source stream stands for all
+                self.svc.observe_latency(records["t_host_ns"][-1:])
             if key == self.calibrated_key:
                 for bus_id in {int(records["calibration_id"][0]), int(records["calibration_id"][-1])}:
                     self._maybe_ask(bus_id)
@@ -129,6 +130,14 @@ class Recorder:
                 self.output.close()
             except OSError as e:
                 self._fail(e)
+
+    def sync_counters(self) -> None:
+        """Bring the service's payloads_recorded and samples_recorded up to date."""
+        for name, total in (("payloads_recorded", self.by_key.total()),
+                            ("samples_recorded", self.samples_by_key.total())):
+            if total > self._synced[name]:
+                self.svc.count(name, total - self._synced[name])
+                self._synced[name] = total
 
     def detail(self) -> dict:
         """The status detail: files, bytes, messages, channels and the payloads and samples per key."""

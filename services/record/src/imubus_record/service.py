@@ -6,9 +6,9 @@ up Zenoh's threads. A full queue drops the payload and counts it (dropped_queue_
 """
 
 import argparse
-import queue
 import threading
 import time
+from collections import deque
 from pathlib import Path
 
 import zenoh
@@ -21,7 +21,7 @@ from .output import Output, check_path
 from .recorder import Recorder
 
 DEFAULT_QUEUE = 16384  # payloads: 2 s of an 8 kHz pipeline in batches of 10 with four algorithms
-IDLE_S = 0.1  # the writer thread wakes at least this often to flush on the time bound
+POLL_S = 0.005  # an idle writer thread looks for payloads this often (and flushes on the time bound)
 DETAIL_EVERY_S = 0.5  # the status detail is refreshed this often
 QUERY_TIMEOUT_S = 5.0
 STOP_TIMEOUT_S = 60.0  # the writer thread's time to write what is queued and close the file
@@ -74,35 +74,68 @@ def configure(args) -> None:
                              "'*' and '**' as whole chunks)") from None
 
 
-def _work(q: queue.Queue, recorder: Recorder, svc: Service) -> None:
-    """The writer thread: write what is queued until the None that ends it, then close the file."""
+class Inbox:
+    """A bounded queue from Zenoh's callback threads to the one writer thread.
+
+    Why not queue.Queue: its lock and condition cost a few µs per payload on Zenoh's threads, thousands
+    of times a second. A deque's append and popleft are atomic; the writer polls it when it runs dry.
+    """
+
+    def __init__(self, size: int):
+        self.size = size
+        self._items: deque = deque()
+        self.peak = 0  # the most payloads that waited at once
+
+    def put(self, item) -> bool:
+        """Queue an item; False, and nothing queued, when the queue is full."""
+        if len(self._items) >= self.size:
+            return False
+        self._items.append(item)
+        return True
+
+    def end(self) -> None:
+        """Queue the end (never refused): the writer writes what came before, then stops."""
+        self._items.append(None)
+
+    def get(self):
+        """The oldest item; IndexError when there is none."""
+        self.peak = max(self.peak, len(self._items))
+        return self._items.popleft()
+
+
+def _work(inbox: Inbox, recorder: Recorder, svc: Service) -> None:
+    """The writer thread: write what is queued until the end, then close the file."""
     next_detail = 0.0
-    peak = 0
+
+    def report() -> None:
+        recorder.sync_counters()
+        svc.detail = {**recorder.detail(), "queue_peak": inbox.peak}  # replaced whole: the status thread reads it
+
     while True:
         try:
-            item = q.get(timeout=IDLE_S)
-        except queue.Empty:
+            item = inbox.get()
+        except IndexError:
             item = ()
         if item is None:
             break
-        peak = max(peak, q.qsize() + 1)  # how close the queue came to full (+1: the item in hand)
         try:
             if item:
                 recorder.handle(*item)
             else:
                 recorder.idle()
+                time.sleep(POLL_S)
         except Exception as e:  # one unusable payload must not end the recording
             svc.drop("internal", f"{type(e).__name__}: {e}")
         now = time.monotonic()
         if now >= next_detail:
             next_detail = now + DETAIL_EVERY_S
-            svc.detail = {**recorder.detail(), "queue_peak": peak}  # replaced whole: the status thread reads it
+            report()
     try:
         recorder.close()
     except Exception as e:  # never a traceback: say what is left
         svc.log.error("closing %s failed (%s: %s); it may lack its summary", recorder.output.writer.path,
                       type(e).__name__, e)
-    svc.detail = {**recorder.detail(), "queue_peak": peak}
+    report()
 
 
 def run(args: argparse.Namespace) -> int:
@@ -113,7 +146,7 @@ def run(args: argparse.Namespace) -> int:
         except OSError as e:
             svc.log.error("cannot create %s: %s", args.output, e.strerror or e)
             return 1
-        q: queue.Queue = queue.Queue(maxsize=args.queue_size)
+        inbox = Inbox(args.queue_size)
         cal_key = keys.calibration(svc.device)
 
         def on_reply(reply: zenoh.Reply) -> None:
@@ -121,23 +154,19 @@ def run(args: argparse.Namespace) -> int:
                 svc.count("calibration_query_errors")
                 return
             sample = reply.ok
-            try:
-                q.put_nowait((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns(), sample.encoding))
-            except queue.Full:
+            if not inbox.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns(), sample.encoding)):
                 svc.drop("queue_full", "calibration reply: the queue is full")
 
         def ask_calibration() -> None:
             svc.session.get(cal_key, on_reply, timeout=QUERY_TIMEOUT_S)
 
         recorder = Recorder(output, svc, ask_calibration)
-        worker = threading.Thread(target=_work, args=(q, recorder, svc), name="record-writer")
+        worker = threading.Thread(target=_work, args=(inbox, recorder, svc), name="record-writer")
         worker.start()
 
         def enqueue(sample: zenoh.Sample) -> None:
             arrival = time.time_ns()
-            try:
-                q.put_nowait((str(sample.key_expr), sample.payload.to_bytes(), arrival, sample.encoding))
-            except queue.Full:
+            if not inbox.put((str(sample.key_expr), sample.payload.to_bytes(), arrival, sample.encoding)):
                 svc.drop("queue_full", f"writing falls behind; the queue of {args.queue_size} payloads is full")
 
         def only_new(earlier: list[zenoh.KeyExpr]):
@@ -159,7 +188,7 @@ def run(args: argparse.Namespace) -> int:
         finally:
             for sub in subs:
                 sub.undeclare()
-            q.put(None)  # the writer drains the queue (it always does, also after a failure), then closes
+            inbox.end()  # the writer drains the queue (it always does, also after a failure), then closes
             worker.join(timeout=STOP_TIMEOUT_S)
             if worker.is_alive():
                 svc.log.error("the writer did not finish within %.0f s; %s may lack its summary",
