@@ -65,6 +65,9 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
 
 def configure(args) -> None:
     """Check that the options go together and the recording can be made; ValueError if not."""
+    if args.device == keys.ANY:
+        raise ValueError("--device: the recorder records one device (name others' keys with --keys)")
+    keys.check_name(args.device, "--device")
     check_path(Path(args.output), split=args.max_duration is not None or args.max_size is not None)
     for expr in args.keys:
         try:
@@ -158,11 +161,11 @@ def run(args: argparse.Namespace) -> int:
                 svc.drop("queue_full", "calibration reply: the queue is full")
 
         def ask_calibration() -> None:
-            svc.session.get(cal_key, on_reply, timeout=QUERY_TIMEOUT_S)
-
-        recorder = Recorder(output, svc, ask_calibration)
-        worker = threading.Thread(target=_work, args=(inbox, recorder, svc), name="record-writer")
-        worker.start()
+            try:
+                svc.session.get(cal_key, on_reply, timeout=QUERY_TIMEOUT_S)
+            except zenoh.ZError as e:
+                svc.count("calibration_query_errors")
+                svc.log.warning("cannot ask %s for the calibration in force: %s", cal_key, e)
 
         def enqueue(sample: zenoh.Sample) -> None:
             arrival = time.time_ns()
@@ -176,14 +179,20 @@ def run(args: argparse.Namespace) -> int:
                     enqueue(sample)
             return on_sample
 
+        recorder = Recorder(output, svc, ask_calibration)
+        # A daemon: should it hang on a dead disk, the process still ends (the file without its summary).
+        worker = threading.Thread(target=_work, args=(inbox, recorder, svc), name="record-writer", daemon=True)
+        worker.start()
         exprs = [f"{keys.ROOT}/{svc.device}/**", *args.keys]
-        subs = [svc.session.declare_subscriber(expr, enqueue if i == 0 else only_new(
-                    [zenoh.KeyExpr(e) for e in exprs[:i]])) for i, expr in enumerate(exprs)]
-        svc.count("calibration_queries")
-        ask_calibration()  # the calibration in force at the start
-        svc.log.info("recording %s to %s (%s%s)", ", ".join(exprs), args.output, args.compression,
-                     f", split into {Path(args.output).stem}_<n>.mcap" if output.split else "")
+        subs = []
         try:
+            for i, expr in enumerate(exprs):
+                callback = enqueue if i == 0 else only_new([zenoh.KeyExpr(e) for e in exprs[:i]])
+                subs.append(svc.session.declare_subscriber(expr, callback))
+            svc.count("calibration_queries")
+            ask_calibration()  # the calibration in force at the start
+            svc.log.info("recording %s to %s (%s%s)", ", ".join(exprs), args.output, args.compression,
+                         f", split into {Path(args.output).stem}_<n>.mcap" if output.split else "")
             svc.wait()  # ready: the subscribers are in place, so a source started now loses nothing
         finally:
             for sub in subs:
