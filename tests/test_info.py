@@ -68,7 +68,7 @@ def test_a_recording_summed_up_as_ros2_bag_info_does_and_more(tmp_path):
     assert s.duration_s == pytest.approx(1.0) and s.files[0].complete
     text = info.format_summary(s)
     lines = text.splitlines()
-    assert lines[0] == "Files:             r.mcap" and lines[2] == "Storage id:        mcap (written by imubus)"
+    assert lines[0] == f"Files:             {path}" and lines[2] == "Storage id:        mcap (written by imubus)"
     assert "Duration:          1.000 s" in lines
     assert f"Start:             {time.strftime('%Y-%m-%d %H:%M:%S', time.localtime(T0 // 10**9))}.000000000" in text
     assert f"({T0} ns)" in text and f"Messages:          {s.messages}" in lines
@@ -95,7 +95,7 @@ def test_a_torn_file_is_summed_up_as_far_as_it_goes_and_says_so(tmp_path, capsys
     out = capsys.readouterr().out
     assert f"Topic: imu/{DEV}/raw | Type: imubus/v1/RAW | Count: 3 | Samples: 30" in out
     recovered = [line for line in out.splitlines() if line.startswith("Recovered:")]
-    assert recovered == ["Recovered:         torn.mcap: the file ends early, after 71 messages: its recorder did "
+    assert recovered == [f"Recovered:         {torn}: the file ends early, after 71 messages: its recorder did "
                          "not finish it (killed, or the disk was full); everything before was read"]
 
 
@@ -118,7 +118,8 @@ def test_the_parts_of_a_split_recording_are_one_recording_in_time_order(tmp_path
     assert [f.path for f in s.files] == [str(p) for p in paths]
     raw = s.topics[f"imu/{DEV}/raw", "imubus"]
     assert (raw.samples, raw.missing, raw.restarts) == (240, 0, 0)
-    assert info.format_summary(s).splitlines()[0] == "Files:             " + ", ".join(p.name for p in paths)
+    lines = info.format_summary(s).splitlines()
+    assert lines[:12] == [f"Files:             {paths[0]}"] + [f"                   {p}" for p in paths[1:]]
 
 
 def test_a_foreign_mcap_file_is_summed_up_without_imubus_lines(tmp_path):

@@ -226,7 +226,7 @@ def test_a_split_recording_is_complete_and_every_part_has_the_calibration(rendez
     info = subprocess.run([sys.executable, "-m", "imubus", "info", *map(str, reversed(parts))], capture_output=True,
                           text=True, timeout=60)
     assert info.returncode == 0, info.stderr
-    assert info.stdout.splitlines()[0].split(":", 1)[1].split() == [p.name + "," for p in parts[:-1]] + [parts[-1].name]
+    assert [line.split()[-1] for line in info.stdout.splitlines()[:len(parts)]] == [str(p) for p in parts]
     assert f"Topic: {keys.calibrated(DEV)} | Type: imubus/v1/CALIBRATED | Count: 700 | Samples: 700" in info.stdout
     assert "Gaps: none" in info.stdout  # the parts continue one another
     assert "00001111 (board test, zero-rate; 350 samples" in info.stdout

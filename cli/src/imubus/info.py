@@ -12,7 +12,6 @@ import os
 import sys
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 from imubus_contract import codec, keys, recording, stopping
 from imubus_contract.sequence import SeqWatch
@@ -228,7 +227,8 @@ def format_summary(s: Summary) -> str:
     def row(label: str, value: str) -> None:
         lines.append(f"{label + ':':<{w}}{value}")
 
-    row("Files", ", ".join(Path(f.path).name for f in s.files))
+    row("Files", s.files[0].path if s.files else "-")
+    lines.extend(" " * w + f.path for f in s.files[1:])
     row("Bag size", _size(sum(f.size for f in s.files)))
     libraries = sorted({f.library for f in s.files if f.library})
     row("Storage id", "mcap" + (f" (written by {', '.join(libraries)})" if libraries else ""))
@@ -250,7 +250,7 @@ def format_summary(s: Summary) -> str:
         row("Undecodable", f"{s.undecodable} messages on imubus channels did not decode")
     for f in s.files:
         if not f.complete:
-            row("Recovered", f"{Path(f.path).name}: {f.problem}")
+            row("Recovered", f"{f.path}: {f.problem}")
     return "\n".join(lines)
 
 
