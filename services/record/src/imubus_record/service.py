@@ -21,7 +21,7 @@ from .output import Output, check_path
 from .recorder import Recorder
 
 DEFAULT_QUEUE = 16384  # payloads: 2 s of an 8 kHz pipeline in batches of 10 with four algorithms
-POLL_S = 0.005  # an idle writer thread looks for payloads this often (and flushes on the time bound)
+POLL_S = 0.02  # an idle writer thread looks for payloads this often (and flushes on the time bound)
 DETAIL_EVERY_S = 0.5  # the status detail is refreshed this often
 QUERY_TIMEOUT_S = 5.0
 STOP_TIMEOUT_S = 60.0  # the writer thread's time to write what is queued and close the file
