@@ -91,6 +91,8 @@ class Inbox:
 
     def put(self, item) -> bool:
         """Queue an item; False, and nothing queued, when the queue is full."""
+        # Without a lock, callbacks on several threads may pass this test together: the bound is a guard
+        # on memory, overrun by at most that many items, never a reason to block.
         if len(self._items) >= self.size:
             return False
         self._items.append(item)
