@@ -18,6 +18,11 @@ COPY constraints.txt ./
 COPY libs/contract libs/contract
 RUN pip install -c constraints.txt ./libs/contract
 
+FROM base AS secure
+# The one-shot deployment writer of docker-compose.yml (runs as root to hand the files to the services' user).
+RUN pip install -c constraints.txt "./libs/contract[secure]"
+ENTRYPOINT ["python", "-m", "imubus_contract.secure"]
+
 FROM base AS acquire
 COPY services/acquire services/acquire
 RUN pip install -c constraints.txt ./services/acquire

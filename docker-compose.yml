@@ -1,25 +1,43 @@
-# imubus on a companion computer: a zenohd router and the four services as its clients.
+# imubus on a companion computer, secured: a zenohd router with TLS, credentials and access
+# control by role, and the four services as its clients with the pipeline role.
 #   docker compose up --build
-# then open http://<host>:9090 for the live web viewer (it streams from gRPC port 9876).
+# The one-shot secure-init service writes the deployment (CA, router certificate, credentials,
+# Zenoh configs: docs/deployment.md) into the "secure" volume the first time and keeps it after.
+# Add the names the robot is reached by to its --host list (here the router's service name,
+# zenohd, for the services), and hand the monitors monitor.json5 from that volume:
+#   docker compose cp secure-init:/secure/monitor.json5 .
+#   imubus-viz --zenoh-config monitor.json5 --zenoh-connect tls/ROBOT:7447     (on the laptop)
 #
-# Kept to a small YAML subset (block mappings, block sequences, JSON-style flow sequences,
-# plain or double-quoted scalars, whole-line comments) that tests/test_compose.py reads
+# Kept to a small YAML subset (block mappings, block sequences, JSON-style flow sequences and
+# maps, plain or double-quoted scalars, whole-line comments) that tests/test_compose.py reads
 # without a YAML library.
 #
-# The router's port is published on the host loopback only: local tools can join the bus
-# (imubus ... --zenoh-mode client --zenoh-connect tcp/127.0.0.1:7447), the network cannot.
+# Only the router's TLS port is open to the network; the web viewer's ports are published on the
+# host loopback only (reach them through an SSH tunnel, or better run viz on the laptop).
 #
 # The acquire service runs the simulator; for a real board, change its command to the serial
 # source and pass the device through (devices: ["/dev/ttyUSB0:/dev/ttyUSB0"]).
 
-name: imubus
-
 services:
+  secure-init:
+    build:
+      context: .
+      target: secure
+    image: "imubus-secure:0.1.0"
+    entrypoint: ["python", "-m", "imubus_contract.secure"]
+    command: ["init", "/secure", "--keep", "--host", "zenohd", "--owner", "10001:10001"]
+    volumes:
+      - "secure:/secure"
+    restart: "no"
+
   zenohd:
     image: "eclipse/zenoh:1.10.2"
-    command: ["--listen", "tcp/[::]:7447", "--no-multicast-scouting", "--rest-http-port", "none"]
+    command: ["-c", "/secure/router.json5", "--rest-http-port", "none"]
     ports:
-      - "127.0.0.1:7447:7447"
+      - "7447:7447"
+    volumes:
+      - "secure:/secure:ro"
+    depends_on: {"secure-init": {"condition": "service_completed_successfully"}}
     restart: unless-stopped
     init: true
 
@@ -32,8 +50,11 @@ services:
     command: ["--source", "sim", "--rate", "200"]
     environment:
       IMUBUS_DEVICE: "imu0"
+      IMUBUS_ZENOH_CONFIG: "/secure/pipeline.json5"
       IMUBUS_ZENOH_MODE: "client"
-      IMUBUS_ZENOH_CONNECT: "tcp/zenohd:7447"
+      IMUBUS_ZENOH_CONNECT: "tls/zenohd:7447"
+    volumes:
+      - "secure:/secure:ro"
     depends_on:
       - zenohd
     restart: unless-stopped
@@ -45,11 +66,15 @@ services:
       target: calibrate
     image: "imubus-calibrate:0.1.0"
     entrypoint: ["imubus-calibrate"]
-    command: ["--profile", "acc_gyro"]
+    command: ["--profile", "acc_gyro", "--calibration-dir", "/data/calibrations"]
     environment:
       IMUBUS_DEVICE: "imu0"
+      IMUBUS_ZENOH_CONFIG: "/secure/pipeline.json5"
       IMUBUS_ZENOH_MODE: "client"
-      IMUBUS_ZENOH_CONNECT: "tcp/zenohd:7447"
+      IMUBUS_ZENOH_CONNECT: "tls/zenohd:7447"
+    volumes:
+      - "secure:/secure:ro"
+      - "calibrations:/data/calibrations"
     depends_on:
       - zenohd
     restart: unless-stopped
@@ -61,11 +86,14 @@ services:
       target: fuse
     image: "imubus-fuse:0.1.0"
     entrypoint: ["imubus-fuse"]
-    command: ["--algorithm", "starlino"]
+    command: ["--algorithm", "inertial"]
     environment:
       IMUBUS_DEVICE: "imu0"
+      IMUBUS_ZENOH_CONFIG: "/secure/pipeline.json5"
       IMUBUS_ZENOH_MODE: "client"
-      IMUBUS_ZENOH_CONNECT: "tcp/zenohd:7447"
+      IMUBUS_ZENOH_CONNECT: "tls/zenohd:7447"
+    volumes:
+      - "secure:/secure:ro"
     depends_on:
       - zenohd
     restart: unless-stopped
@@ -77,15 +105,17 @@ services:
       target: viz
     image: "imubus-viz:0.1.0"
     entrypoint: ["imubus-viz"]
-    command: ["--mode", "web", "--web-port", "9090", "--grpc-port", "9876", "--rrd", "/data/imubus.rrd"]
+    command: ["--mode", "web", "--bind", "0.0.0.0", "--web-port", "9090", "--grpc-port", "9876", "--rrd", "/data/imubus.rrd"]
     environment:
       IMUBUS_DEVICE: "imu0"
+      IMUBUS_ZENOH_CONFIG: "/secure/monitor.json5"
       IMUBUS_ZENOH_MODE: "client"
-      IMUBUS_ZENOH_CONNECT: "tcp/zenohd:7447"
+      IMUBUS_ZENOH_CONNECT: "tls/zenohd:7447"
     ports:
-      - "9090:9090"
-      - "9876:9876"
+      - "127.0.0.1:9090:9090"
+      - "127.0.0.1:9876:9876"
     volumes:
+      - "secure:/secure:ro"
       - "recordings:/data"
     depends_on:
       - zenohd
@@ -93,4 +123,6 @@ services:
     init: true
 
 volumes:
+  secure: {}
   recordings: {}
+  calibrations: {}

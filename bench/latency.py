@@ -1,13 +1,18 @@
 """End-to-end latency of the imubus pipeline against bare Zenoh hops, measured in one run.
 
-  python bench/latency.py [--rate 200] [--seconds 10] [--batch 1]
+  python bench/latency.py [--rate 200] [--seconds 10] [--batch 1] [--secure]
 
 Chain "pipeline": acquire (simulator) -> calibrate -> fuse, each a real process, and this script
 subscribed to imu/<device>/attitude/starlino. Chain "bare": bench/zenoh_hop.py as a source and two
 pass-through relays, and this script subscribed to the last relay's key. Both chains make three
 Zenoh hops, run one after the other on loopback as peers with multicast off, meeting at a
 rendezvous this script's own session listens on. Latency of a sample = time.time_ns() on arrival
-here - its t_host_ns. The first --warmup seconds of data are discarded.
+here - its t_host_ns. The first --warmup seconds of data are discarded. CPU per sample is the
+chain's processes' user + system time over the measurement window (from /proc), per sample.
+
+With --secure, both chains run once more as clients of a secured router (TLS, user/password
+authentication, access control: `imubus secure init`), held by this script's session, with the
+pipeline role: the cost of the secured deployment, beside the plain one.
 """
 
 import argparse
@@ -24,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from imubus_contract import codec, keys, messages, session
+from imubus_contract import codec, keys, messages, secure, session
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import zenoh_hop  # noqa: E402  (the bench's own helper script, next to this file)
@@ -87,16 +92,26 @@ class Result:
     p50_ms: float = float("nan")
     p99_ms: float = float("nan")
     max_ms: float = float("nan")
+    cpu_us: float = float("nan")  # CPU of the chain's processes per sample, µs
     error: str | None = None
 
     @classmethod
-    def of(cls, name: str, seq: np.ndarray, lat_ns: np.ndarray) -> "Result":
+    def of(cls, name: str, seq: np.ndarray, lat_ns: np.ndarray, cpu_s: float) -> "Result":
         if lat_ns.size == 0:
             return cls(name, error="no samples in the measurement window")
         ms = lat_ns / 1e6
         p50, p99 = np.percentile(ms, [50, 99])
         lost = int(seq.max() - seq.min() + 1 - np.unique(seq).size)
-        return cls(name, int(ms.size), lost, float(p50), float(p99), float(ms.max()))
+        return cls(name, int(ms.size), lost, float(p50), float(p99), float(ms.max()), cpu_s / ms.size * 1e6)
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time a process has used so far, s (0 once it is gone)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
 
 
 @dataclass
@@ -116,6 +131,10 @@ class Processes:
             proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
                                     env=env, cwd=self.log_dir, start_new_session=True)
         self.children.append((name, proc, path))
+
+    def cpu_seconds(self) -> float:
+        """CPU time all children have used so far, s."""
+        return sum(cpu_seconds(p.pid) for _, p, _ in self.children)
 
     def dead(self) -> list[str]:
         """Names and exit codes of children that have exited."""
@@ -169,7 +188,8 @@ def pipeline_commands(args, zenoh_flags: list[str]) -> tuple[str, list[tuple[str
 def bare_commands(args, zenoh_flags: list[str]) -> tuple[str, list[tuple[str, list[str]]], object]:
     """(key to subscribe, [(name, argv)], payload decoder) of the bare Zenoh chain."""
     hop = [sys.executable, str(HOP_SCRIPT)]
-    key = [f"bench/{args.device}/hop{i}" for i in range(3)]
+    # Keys the pipeline role may publish on, so the chain also runs through a secured router.
+    key = [keys.raw(args.device), keys.calibrated(args.device), keys.attitude(args.device, "bare")]
     cmds = [
         ("source", [*hop, "source", "--key", key[0], "--rate", str(args.rate), "--batch", str(args.batch),
                     *zenoh_flags]),
@@ -179,14 +199,30 @@ def bare_commands(args, zenoh_flags: list[str]) -> tuple[str, list[tuple[str, li
     return key[2], cmds, zenoh_hop.decode
 
 
-def measure(name: str, build, args) -> Result:
+def open_bus(secure_dir: Path | None):
+    """This script's session the chain meets at, and the flags that join a process to it."""
+    port = free_port()
+    if secure_dir is None:
+        rendezvous = f"tcp/127.0.0.1:{port}"
+        zs = session.open_session(argparse.Namespace(zenoh_mode="peer", zenoh_connect="none",
+                                                     zenoh_listen=rendezvous, zenoh_multicast=None,
+                                                     zenoh_config=None))
+        return zs, rendezvous, session.zenoh_argv("peer", connect=[rendezvous], listen=["tcp/127.0.0.1:0"])
+    import json
+
+    import zenoh
+
+    config = zenoh.Config.from_file(str(secure_dir / "router.json5"))
+    config.insert_json5("listen/endpoints", json.dumps([f"tls/127.0.0.1:{port}"]))
+    return zenoh.open(config), f"tls/127.0.0.1:{port} (secure router)", [
+        "--zenoh-config", str(secure_dir / "pipeline.json5"), "--zenoh-mode", "client",
+        "--zenoh-connect", f"tls/localhost:{port}"]
+
+
+def measure(name: str, build, args, secure_dir: Path | None = None) -> Result:
     """Run one chain against a fresh rendezvous session of this script; the result."""
-    rendezvous = f"tcp/127.0.0.1:{free_port()}"
-    zs = session.open_session(argparse.Namespace(zenoh_mode="peer", zenoh_connect="none",
-                                                 zenoh_listen=rendezvous, zenoh_multicast=None,
-                                                 zenoh_config=None))
+    zs, rendezvous, flags = open_bus(secure_dir)
     try:
-        flags = session.zenoh_argv("peer", connect=[rendezvous], listen=["tcp/127.0.0.1:0"])
         key, cmds, decode = build(args, flags)
         collector = Collector(decode)
         sub = zs.declare_subscriber(key, collector)
@@ -202,13 +238,14 @@ def measure(name: str, build, args) -> Result:
         return Result(name, error=window)
     if collector.errors:
         log(f"{name}: {collector.errors} payloads failed to decode")
-    result = Result.of(name, *collector.window(*window))
+    start_ns, end_ns, cpu_s = window
+    result = Result.of(name, *collector.window(start_ns, end_ns), cpu_s)
     log(f"{name}: {result.samples} samples measured")
     return result
 
 
-def run_chain(name: str, cmds, collector: Collector, procs: Processes, args) -> tuple[int, int] | str:
-    """Start the chain, wait for data, let it run, stop it; the measurement window (ns) or why it failed."""
+def run_chain(name: str, cmds, collector: Collector, procs: Processes, args) -> tuple[int, int, float] | str:
+    """Start the chain, wait for data, let it run, stop it; the window (ns) and its CPU (s), or why it failed."""
     try:
         for proc_name, argv in cmds:
             procs.start(proc_name, argv)
@@ -222,13 +259,16 @@ def run_chain(name: str, cmds, collector: Collector, procs: Processes, args) -> 
         start_ns = collector.first_arrival_ns() + int(args.warmup * 1e9)
         end_ns = start_ns + int(args.seconds * 1e9)
         log(f"{name}: data flowing; discarding {args.warmup:g} s, then measuring {args.seconds:g} s")
+        cpu_start = None
         while time.time_ns() < end_ns:
             if procs.dead():
                 why = f"exited while measuring: {', '.join(procs.dead())}"
                 log(f"{name}: {why}\n{procs.tails()}")
                 return why
-            time.sleep(0.1)
-        return start_ns, end_ns
+            if cpu_start is None and time.time_ns() >= start_ns:
+                cpu_start = procs.cpu_seconds()
+            time.sleep(0.05)
+        return start_ns, end_ns, procs.cpu_seconds() - (cpu_start or 0.0)
     finally:
         unclean = {n: c for n, c in procs.stop().items() if c != 0}
         if unclean:
@@ -240,17 +280,21 @@ def table(results: list[Result], args) -> str:
     expected = round(args.rate * args.seconds)
     lines = [f"rate {args.rate:g} Hz, batch {args.batch}, {args.seconds:g} s measured after {args.warmup:g} s "
              f"warm-up (about {expected} samples expected), 3 Zenoh hops each",
-             f"{'chain':<10}{'samples':>9}{'lost':>6}{'p50 ms':>10}{'p99 ms':>10}{'max ms':>10}"]
+             f"{'chain':<14}{'samples':>9}{'lost':>6}{'p50 ms':>10}{'p99 ms':>10}{'max ms':>10}{'cpu us':>10}"]
     for r in results:
         if r.error:
-            lines.append(f"{r.name:<10}  failed: {r.error}")
+            lines.append(f"{r.name:<14}  failed: {r.error}")
         else:
-            lines.append(f"{r.name:<10}{r.samples:>9}{r.lost:>6}{r.p50_ms:>10.3f}{r.p99_ms:>10.3f}{r.max_ms:>10.3f}")
+            lines.append(f"{r.name:<14}{r.samples:>9}{r.lost:>6}{r.p50_ms:>10.3f}{r.p99_ms:>10.3f}{r.max_ms:>10.3f}"
+                         f"{r.cpu_us:>10.1f}")
     by_name = {r.name: r for r in results if not r.error}
-    if {"pipeline", "bare"} <= by_name.keys():
-        pipe, bare = by_name["pipeline"], by_name["bare"]
-        lines.append(f"{'ratio':<10}{'':>9}{'':>6}{pipe.p50_ms / bare.p50_ms:>9.2f}x{pipe.p99_ms / bare.p99_ms:>9.2f}x"
-                     f"{'':>10}  (pipeline / bare)")
+    for a, b, what in (("pipeline", "bare", "pipeline / bare"), ("pipeline-tls", "bare-tls", "pipeline / bare, TLS"),
+                       ("pipeline-tls", "pipeline", "TLS / plain, pipeline"), ("bare-tls", "bare", "TLS / plain, bare")):
+        if {a, b} <= by_name.keys():
+            x, y = by_name[a], by_name[b]
+            lines.append(f"{'ratio':<14}{'':>9}{'':>6}{x.p50_ms / y.p50_ms:>9.2f}x{x.p99_ms / y.p99_ms:>9.2f}x"
+                         f"{'':>10}{x.cpu_us / y.cpu_us:>9.2f}x  ({what})")
+    lines.append("cpu us: CPU of the chain's three processes per sample (user + system)")
     return "\n".join(lines)
 
 
@@ -267,6 +311,8 @@ def make_parser() -> argparse.ArgumentParser:
                    help="give up on a chain if no data arrives within this time")
     p.add_argument("--device", default="bench", help="device name of the pipeline run")
     p.add_argument("--only", choices=["pipeline", "bare"], help="run one chain only; both when not given")
+    p.add_argument("--secure", action="store_true",
+                   help="also run the chains over a secured router (TLS, credentials, access control)")
     return p
 
 
@@ -284,6 +330,11 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
     chains = [("pipeline", pipeline_commands), ("bare", bare_commands)]
     results = [measure(name, build, args) for name, build in chains if args.only in (None, name)]
+    if args.secure:
+        with tempfile.TemporaryDirectory(prefix="imubus-bench-secure-") as tmp:
+            secure.init(Path(tmp) / "dep")
+            results += [measure(f"{name}-tls", build, args, Path(tmp) / "dep") for name, build in chains
+                        if args.only in (None, name)]
     print(table(results, args))
     return 1 if any(r.error for r in results) else 0
 

@@ -22,17 +22,19 @@ def test_hop_payload_round_trip_and_bad_size():
         zenoh_hop.decode(b"\0" * 15)  # not a whole number of 16-byte records
 
 
-def test_latency_bench_short_run():
+def test_latency_bench_short_run_plain_and_secure():
     run = subprocess.run([sys.executable, str(ROOT / "bench" / "latency.py"), "--rate", "200", "--seconds", "1",
-                          "--warmup", "0.5", "--device", "benchtest"],
-                         capture_output=True, text=True, timeout=90)
+                          "--warmup", "0.5", "--device", "benchtest", "--secure"],
+                         capture_output=True, text=True, timeout=180)
     assert run.returncode == 0, run.stderr[-3000:]
     rows = {m.group(1): m.groups()[1:] for m in
-            re.finditer(r"^(pipeline|bare)\s+(\d+)\s+(\d+)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)$", run.stdout, re.M)}
-    assert set(rows) == {"pipeline", "bare"}, run.stdout
-    for name, (samples, lost, p50, p99, peak) in rows.items():
+            re.finditer(r"^((?:pipeline|bare)(?:-tls)?)\s+(\d+)\s+(\d+)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)"
+                        r"\s+([\d.]+)$", run.stdout, re.M)}
+    assert set(rows) == {"pipeline", "bare", "pipeline-tls", "bare-tls"}, run.stdout
+    for name, (samples, lost, p50, p99, peak, cpu) in rows.items():
         assert 150 <= int(samples) <= 250, f"{name}: about 200 samples in 1 s at 200 Hz"
         assert int(lost) == 0, name
         assert 0 < float(p50) <= float(p99) <= float(peak), name
+        assert float(cpu) > 0, name
     assert re.search(r"^ratio\s+[\d.]+x\s+[\d.]+x", run.stdout, re.M)
     assert "unclean exit" not in run.stderr and "did not stop" not in run.stderr

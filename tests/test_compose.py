@@ -160,8 +160,11 @@ def zenoh_setting(spec: dict, name: str) -> str | None:
 
 
 # -- docker-compose.yml ---------------------------------------------------------------------------
+SECURE_MOUNT = "/secure"
+
+
 def test_service_names(services):
-    assert set(services) == {"zenohd", *SERVICES}
+    assert set(services) == {"secure-init", "zenohd", *SERVICES}
 
 
 def test_zenohd_image_is_the_installed_zenoh_version(services):
@@ -170,30 +173,53 @@ def test_zenohd_image_is_the_installed_zenoh_version(services):
     assert f"eclipse-zenoh=={zenoh_version}" in (ROOT / "constraints.txt").read_text().split()
 
 
-def test_zenohd_listens_explicitly_without_multicast(services):
-    command = services["zenohd"]["command"]
-    assert flag_value(command, "--listen") == "tcp/[::]:7447"
-    assert "--no-multicast-scouting" in command
+def test_the_deployment_is_written_once_by_the_init_service(services):
+    init = services["secure-init"]
+    argv = argv_of(init)
+    assert argv[:3] == ["python", "-m", "imubus_contract.secure"]
+    from imubus_contract.secure import build_parser
+
+    args = build_parser().parse_args(argv[3:])  # the command the init container runs is valid
+    assert args.action == "init" and args.directory == SECURE_MOUNT and args.keep, "kept after the first start"
+    assert "zenohd" in args.host, "the services reach the router by its service name: the certificate names it"
+    assert init["volumes"] == [f"secure:{SECURE_MOUNT}"] and init["restart"] == "no"
+    assert init["build"] == {"context": ".", "target": "secure"}
+
+
+def test_zenohd_runs_the_secure_router_config(services):
+    zenohd = services["zenohd"]
+    assert flag_value(zenohd["command"], "-c") == f"{SECURE_MOUNT}/router.json5"
+    assert f"secure:{SECURE_MOUNT}:ro" in zenohd["volumes"]
+    assert zenohd["depends_on"] == {"secure-init": {"condition": "service_completed_successfully"}}
+    from imubus_contract.secure import DEFAULT_PORT, router_config
+
+    config = router_config(Path(SECURE_MOUNT), [f"tls/[::]:{DEFAULT_PORT}"])
+    assert config["listen"]["endpoints"] == [f"tls/[::]:{zenohd_port(services)}"], "the port compose publishes"
+    assert config["access_control"]["default_permission"] == "deny"
 
 
 def zenohd_port(services) -> int:
-    return int(flag_value(services["zenohd"]["command"], "--listen").rsplit(":", 1)[1])
+    (published,) = services["zenohd"]["ports"]
+    return int(published.rsplit(":", 1)[1])
 
 
 @pytest.mark.parametrize("svc", SERVICES)
-def test_service_is_a_client_of_zenohd(services, svc):
+def test_service_is_a_client_of_zenohd_with_its_role(services, svc):
     spec = services[svc]
     assert zenoh_setting(spec, "mode") == "client"
     endpoints = zenoh_setting(spec, "connect").split(",")
-    assert endpoints == [f"tcp/zenohd:{zenohd_port(services)}"], "connects to the router and nothing else"
+    assert endpoints == [f"tls/zenohd:{zenohd_port(services)}"], "connects to the router over TLS and nothing else"
+    role = "monitor" if svc == "viz" else "pipeline"  # viz only reads
+    assert zenoh_setting(spec, "config") == f"{SECURE_MOUNT}/{role}.json5"
+    assert f"secure:{SECURE_MOUNT}:ro" in spec["volumes"]
     assert not zenoh_setting(spec, "multicast"), "no multicast scouting inside the compose network"
     assert spec["depends_on"] == ["zenohd"]
     assert spec["restart"] in ("always", "unless-stopped", "on-failure")
     assert spec["build"] == {"context": ".", "target": svc}
 
 
-def test_every_service_restarts(services):
-    assert all(spec.get("restart") for spec in services.values())
+def test_every_long_running_service_restarts(services):
+    assert all(spec.get("restart") not in (None, "no") for name, spec in services.items() if name != "secure-init")
 
 
 def test_device_name_is_one_and_the_same(services):
@@ -246,21 +272,35 @@ def test_every_flag_and_choice_is_accepted(services, help_texts, svc):
         assert name in text, f"{svc} --help does not mention {name}"
 
 
-def test_viz_ports_and_recording_volume(compose, services):
+def test_viz_ports_are_on_the_host_loopback_and_recordings_in_a_volume(compose, services):
     viz = services["viz"]
     argv = argv_of(viz)
     web, grpc = flag_value(argv, "--web-port"), flag_value(argv, "--grpc-port")
     assert (web, grpc) == ("9090", "9876")
-    assert viz["ports"] == [f"{web}:{web}", f"{grpc}:{grpc}"]
-    volume, _, mount = viz["volumes"][0].partition(":")
+    assert viz["ports"] == [f"127.0.0.1:{web}:{web}", f"127.0.0.1:{grpc}:{grpc}"], "no viewer port on the network"
+    assert flag_value(argv, "--bind") == "0.0.0.0", "inside its container, for the host's port mapping"
+    volume, _, mount = next(v for v in viz["volumes"] if not v.startswith("secure:")).partition(":")
     assert volume in compose["volumes"], "a named volume, so recordings outlive the container"
     rrd = flag_value(argv, "--rrd")
     assert rrd.endswith(".rrd") and Path(rrd).parent == Path(mount)
 
 
-def test_router_port_is_published_on_loopback_only(services):
-    port = zenohd_port(services)
-    assert services["zenohd"]["ports"] == [f"127.0.0.1:{port}:{port}"]
+def test_only_the_router_port_is_open_to_the_network(services):
+    for name, spec in services.items():
+        for published in spec.get("ports", []):
+            if published.count(":") < 2 or not published.startswith("127.0.0.1:"):
+                assert name == "zenohd", f"{name} publishes {published} beyond the host loopback"
+
+
+def test_a_real_compose_implementation_accepts_the_file():
+    import shutil
+
+    exe = shutil.which("docker-compose")
+    if exe is None:
+        pytest.skip("no docker-compose (Debian: apt-get install docker-compose) to validate the file with")
+    run = subprocess.run([exe, "-f", str(ROOT / "docker-compose.yml"), "config", "--quiet"],
+                         capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert run.returncode == 0, run.stderr
 
 
 # -- Dockerfile ---------------------------------------------------------------------------------
@@ -273,6 +313,12 @@ def pip_installs(stage: dict) -> list[str]:
             skip = {i + 1 for i, t in enumerate(tokens) if t in ("-c", "--constraint")}
             paths += [t for i, t in enumerate(tokens) if i not in skip and not t.startswith("-")]
     return paths
+
+
+def test_secure_stage_holds_only_the_contract_with_its_certificate_tools(stages):
+    stage = stages["secure"]
+    assert stage["from"] == "base"
+    assert pip_installs(stage) == ['"./libs/contract[secure]"']
 
 
 def test_base_stage_is_pinned_python_311_slim_with_the_contract(stages):

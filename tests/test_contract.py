@@ -1,9 +1,11 @@
 """The wire contract: key expressions, codec round trips, malformed payloads, frame conventions."""
 
+import json
+
 import numpy as np
 import pytest
 
-from imubus_contract import codec, frames, keys
+from imubus_contract import codec, frames, keys, messages
 from imubus_contract.messages import DTYPES, Kind, empty
 
 
@@ -71,7 +73,7 @@ def test_record_sizes_are_fixed():
     (lambda p: p[:6] + (53).to_bytes(2, "little") + p[8:], "record size"),
     (lambda p: p[:-1], "does not hold"),
     (lambda p: p + b"\0", "does not hold"),
-    (lambda p: p[:8] + (2**32 - 1).to_bytes(4, "little") + p[12:], "does not hold"),
+    (lambda p: p[:8] + (2**32 - 1).to_bytes(4, "little") + p[12:], "record limit"),
 ])
 def test_malformed_payloads_raise_codec_error(mutate, message):
     payload = codec.encode(Kind.RAW, empty(Kind.RAW, 3))
@@ -136,3 +138,48 @@ def test_contract_document_matches_the_dtypes():
             assert dtype.fields[name][1] == int(offset), name
             size = {"f64": 8, "i32": 4, "u32": 4}[typ] * int(count or 1)
             assert dtype.fields[name][0].itemsize == size, name
+
+
+def test_payloads_over_the_limits_are_refused_unread():
+    from imubus_contract.messages import Kind
+
+    assert codec.max_records(Kind.RAW) == codec.MAX_RECORDS
+    assert codec.max_records(Kind.ATTITUDE) * 164 + codec.HEADER_SIZE <= codec.MAX_PAYLOAD_BYTES
+    big = messages.empty(Kind.RAW, codec.MAX_RECORDS + 5)
+    with pytest.raises(ValueError, match="split the batch"):
+        codec.encode(Kind.RAW, big)
+    parts = codec.encode_split(Kind.RAW, big)
+    assert [len(codec.decode(p)[1]) for p in parts] == [codec.MAX_RECORDS, 5]
+    header = codec.encode(Kind.RAW, messages.empty(Kind.RAW, 0))[:8]
+    lying = header + (codec.MAX_RECORDS + 1).to_bytes(4, "little") + bytes(52 * (codec.MAX_RECORDS + 1))
+    with pytest.raises(codec.CodecError, match="record limit"):
+        codec.decode(lying)
+    with pytest.raises(codec.CodecError, match="byte limit"):
+        codec.decode(bytes(codec.MAX_PAYLOAD_BYTES + 1))
+
+    with pytest.raises(codec.CodecError, match="byte limit"):
+        codec.payload_of(type("S", (), {"key_expr": "imu/d/raw", "payload": _Sized(codec.MAX_PAYLOAD_BYTES + 1)})())
+
+
+class _Sized:
+    """A payload of a given size whose bytes must not be read."""
+
+    def __init__(self, size):
+        self.size = size
+
+    def __len__(self):
+        return self.size
+
+    def to_bytes(self):
+        raise AssertionError("an oversized payload must not be read")
+
+
+def test_status_reports_signed_by_a_key_are_told_from_forged_ones():
+    from imubus_contract.service import sign, signed_by
+
+    key = b"k" * 32
+    report = json.loads(json.dumps(sign({"service": "acquire", "rates_hz": {"x": 0.1}, "time_ns": 5}, key)))
+    assert signed_by(report, key)
+    assert not signed_by(report, b"other key")
+    assert not signed_by({**report, "state": "stopped"}, key)  # any change breaks it
+    assert not signed_by({"service": "acquire"}, key)

@@ -2,6 +2,7 @@
 
 import sys
 
+from imubus_contract import secure as secure_cli
 from imubus_contract.service import ArgumentParser
 
 from . import evaluate, up
@@ -17,13 +18,18 @@ def build_parser() -> ArgumentParser:
     commands = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=ArgumentParser)
     up.add_parser(commands)
     evaluate.add_parser(commands)
+    # Listed here; its command line is secure_cli's own (see main).
+    commands.add_parser("secure", help="write a secured deployment: CA, certificates, credentials, Zenoh configs "
+                        "per role (imubus secure init --help)", add_help=False)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     """Dispatch `imubus <command> ...`; returns the exit code."""
-    parser = build_parser()
     argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["secure"]:
+        return secure_cli.main(argv[1:])
+    parser = build_parser()
     args = parser.parse_args(argv)
     args.argv = argv  # the command as typed, for the reports that say how they were made
     if args.command is None:

@@ -15,6 +15,7 @@ import argparse
 import ctypes
 import json
 import os
+import secrets
 import signal
 import subprocess
 import sys
@@ -26,12 +27,15 @@ import zenoh
 from imubus_acquire import service as acquire_cli
 from imubus_calibrate import cli as calibrate_cli
 from imubus_contract import codec, keys, session, stopping
+from imubus_contract.secure import SecureError
 from imubus_contract.frames import roll_pitch_from_up
 from imubus_contract.messages import Kind
-from imubus_contract.service import (HelpFormatter, UsageError, add_device_argument, port_number, positive_float,
-                                     raising_errors)
+from imubus_contract.service import (STATUS_KEY_ENV, HelpFormatter, UsageError, add_device_argument, port_number,
+                                     positive_float, raising_errors, signed_by)
 from imubus_fuse import cli as fuse_cli
 from imubus_viz import service as viz_cli
+
+from .rendezvous import bus_for
 
 SERVICES = ("acquire", "calibrate", "fuse", "viz")
 CLIS = {"acquire": acquire_cli, "calibrate": calibrate_cli, "fuse": fuse_cli, "viz": viz_cli}
@@ -45,6 +49,14 @@ PASSED_ON = {
 DEFAULT_ZENOH_PORT = 7447
 START_TIMEOUT_S = 30.0  # a cold Python start of four processes on a small board takes a while
 STOP_TIMEOUT_S = 10.0
+
+
+def _addresses(text: str) -> list[str]:
+    """--listen: a comma list of addresses."""
+    items = [a.strip() for a in text.split(",") if a.strip()]
+    if not items:
+        raise argparse.ArgumentTypeError("expected one or more addresses, e.g. 127.0.0.1,198.18.0.1")
+    return items
 
 
 def _borrow(group, parser: argparse.ArgumentParser, dests) -> None:
@@ -66,7 +78,22 @@ def add_parser(commands) -> None:
     p.add_argument("--duration", type=positive_float, metavar="SECONDS",
                    help="stop after this many seconds (default: run until Ctrl-C or SIGTERM)")
     p.add_argument("--zenoh-port", type=port_number, default=DEFAULT_ZENOH_PORT, metavar="PORT",
-                   help="loopback TCP port of the Zenoh rendezvous")
+                   help="port of the Zenoh rendezvous (loopback TCP), or of the router with --secure (TLS)")
+    sec = p.add_argument_group("secure deployment", "a router with TLS, credentials and access control by "
+                               "role (docs/deployment.md)")
+    sec.add_argument("--secure", metavar="DIR",
+                     help="the deployment written by `imubus secure init DIR`: the router listens on TLS at "
+                          "--zenoh-port and the services join it with the pipeline role")
+    sec.add_argument("--listen", type=_addresses, default=["127.0.0.1"], metavar="ADDR[,ADDR...]",
+                     help="with --secure: the addresses the router listens on, e.g. the robot's address on "
+                          "the network its monitors come from (its certificate must name it: "
+                          "imubus secure init --host) (default: 127.0.0.1)")
+    sec.add_argument("--zenohd", nargs="?", const="zenohd", metavar="PATH",
+                     help="with --secure: run the router as zenohd (PATH, or found on the PATH) instead of "
+                          "eclipse-zenoh's own router in this process")
+    p.add_argument("--viz-bind", default="127.0.0.1", metavar="ADDR",
+                   help="address the web viewer and its gRPC server listen on; 0.0.0.0 opens them to the network "
+                        "(they have no authentication: prefer viz on the laptop as a monitor, docs/deployment.md)")
     p.add_argument("--print-period", type=float, default=2.0, metavar="SECONDS",
                    help="how often to print the latest attitude (0: never)")
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"],
@@ -90,10 +117,16 @@ def _to_argv(action: argparse.Action, value) -> list[str]:
     return [word for item in items for word in (flag, str(item))]
 
 
-def plan(args: argparse.Namespace, parser_of=lambda name: CLIS[name].build_parser()) -> list[tuple[str, list[str]]]:
-    """The (service, argv after `python -m imubus_<service>`) of every process to start, in pipeline order."""
-    common = ["--device", args.device, "--log-level", args.log_level] + session.zenoh_argv(
-        mode="peer", connect=[f"tcp/127.0.0.1:{args.zenoh_port}"], listen=["tcp/127.0.0.1:0"])
+def plan(args: argparse.Namespace, zenoh_argv: list[str] | None = None,
+         parser_of=lambda name: CLIS[name].build_parser()) -> list[tuple[str, list[str]]]:
+    """The (service, argv after `python -m imubus_<service>`) of every process to start, in pipeline order.
+
+    zenoh_argv joins them to the bus (default: the plain rendezvous at --zenoh-port).
+    """
+    if zenoh_argv is None:
+        zenoh_argv = session.zenoh_argv(mode="peer", connect=[f"tcp/127.0.0.1:{args.zenoh_port}"],
+                                        listen=["tcp/127.0.0.1:0"])
+    common = ["--device", args.device, "--log-level", args.log_level] + zenoh_argv
     procs = []
     for name in SERVICES:
         if name == "viz" and args.viz == "none":
@@ -102,7 +135,8 @@ def plan(args: argparse.Namespace, parser_of=lambda name: CLIS[name].build_parse
         argv = [word for dest in PASSED_ON[name] if getattr(args, dest) != actions[dest].default
                 for word in _to_argv(actions[dest], getattr(args, dest))]
         if name == "viz":
-            argv += ["--mode", args.viz] + (["--rrd", os.path.abspath(args.rrd)] if args.rrd else [])
+            argv += ["--mode", args.viz, "--bind", args.viz_bind] + (
+                ["--rrd", os.path.abspath(args.rrd)] if args.rrd else [])
         procs.append((name, argv + common))
     return procs
 
@@ -130,8 +164,10 @@ def _die_with_parent() -> None:
 class Monitor:
     """Watches the pipeline over Zenoh: which services are alive and the latest attitude."""
 
-    def __init__(self, sess: zenoh.Session, device: str, algorithm: str):
+    def __init__(self, sess: zenoh.Session, device: str, algorithm: str, status_key: bytes):
         self.algorithm = algorithm
+        self.status_key = status_key
+        self.forged = 0  # status reports not signed by up's own children: ignored
         self.alive: set[str] = set()
         self.latest: dict[str, np.ndarray] = {}
         self.status: dict[str, dict] = {}
@@ -150,7 +186,7 @@ class Monitor:
 
     def _on_data(self, sample: zenoh.Sample) -> None:
         try:
-            kind, batch = codec.decode(sample.payload.to_bytes())
+            kind, batch = codec.decode(codec.payload_of(sample))
         except codec.CodecError:
             return  # the services count malformed payloads; the monitor only displays
         if len(batch):
@@ -159,10 +195,13 @@ class Monitor:
 
     def _on_status(self, sample: zenoh.Sample) -> None:
         try:
-            report = json.loads(sample.payload.to_string())
+            report = json.loads(codec.payload_of(sample))
+            if not signed_by(report, self.status_key):
+                self.forged += 1  # not from a child of this up: another process may publish anything
+                return
             with self._lock:
                 self.status[report["service"]] = report
-        except (ValueError, KeyError, TypeError):
+        except (ValueError, KeyError, TypeError, AttributeError):
             pass
 
     def line(self) -> str:
@@ -187,17 +226,6 @@ class Monitor:
     def close(self) -> None:
         for s in self._subs:
             s.undeclare()
-
-
-def _open_rendezvous(port: int) -> zenoh.Session:
-    config = session.build_config(argparse.Namespace(
-        zenoh_mode="peer", zenoh_listen=f"tcp/127.0.0.1:{port}", zenoh_connect="none",
-        zenoh_multicast=None, zenoh_config=None))
-    try:
-        return zenoh.open(config)
-    except zenoh.ZError as e:
-        raise SystemExit(f"imubus up: cannot listen on tcp/127.0.0.1:{port} ({e}); "
-                         "is another imubus up or a zenohd running? Choose another --zenoh-port.") from None
 
 
 def _stop(children: list[tuple[str, subprocess.Popen]]) -> dict[str, int]:
@@ -225,7 +253,7 @@ def _await(condition, timeout_s: float, stop: threading.Event, children) -> None
         stop.wait(0.05)
 
 
-def _start(procs, monitor: Monitor, stop: threading.Event, children: list) -> None:
+def _start(procs, monitor: Monitor, stop: threading.Event, children: list, env: dict) -> None:
     """Start the consumers first and the source once they are all subscribed, so nothing is missed."""
     consumers = {name for name, _ in procs if name != "acquire"}
     for name, argv in reversed(procs):
@@ -234,10 +262,11 @@ def _start(procs, monitor: Monitor, stop: threading.Event, children: list) -> No
         if stop.is_set():
             return
         command = [sys.executable, "-m", f"imubus_{name}"] + argv
-        children.insert(0, (name, subprocess.Popen(command, preexec_fn=_die_with_parent)))
+        children.insert(0, (name, subprocess.Popen(command, preexec_fn=_die_with_parent, env=env)))
 
 
-def _supervise(args, names: list[str], monitor: Monitor, stop: threading.Event, children, started: float) -> str | None:
+def _supervise(args, bus, names: list[str], monitor: Monitor, stop: threading.Event, children,
+               started: float) -> str | None:
     """Report progress until a stop, --duration, or a failure; returns what failed, if anything."""
     announced = False
     next_print = started + args.print_period
@@ -249,8 +278,8 @@ def _supervise(args, names: list[str], monitor: Monitor, stop: threading.Event, 
         now = time.monotonic()
         if not announced and set(names) <= monitor.alive:
             announced = True
-            print(f"imubus up: {', '.join(names)} running on device {args.device!r} "
-                  f"(zenoh rendezvous tcp/127.0.0.1:{args.zenoh_port}) after {now - started:.1f} s", flush=True)
+            print(f"imubus up: {', '.join(names)} running on device {args.device!r} after {now - started:.1f} s; "
+                  f"{bus.describe()}", flush=True)
             if args.rrd:
                 print(f"imubus up: recording to {os.path.abspath(args.rrd)}", flush=True)
             print("imubus up: Ctrl-C stops everything", flush=True)
@@ -274,25 +303,30 @@ def run(args: argparse.Namespace) -> int:
         signal.signal(sig, lambda *_: stop.set())
     if stopping.requested():
         stop.set()
-    procs = plan(args)
     try:
+        bus = bus_for(args)
+        procs = plan(args, bus.service_argv())
         check(procs)
-    except UsageError as e:
+    except (UsageError, SecureError) as e:
         print(f"imubus up: error: {e}", file=sys.stderr)
         return 2
     shown = fuse_cli.algorithm_names(args.algorithm)[0]
-    rendezvous = _open_rendezvous(args.zenoh_port)
-    monitor = Monitor(rendezvous, args.device, shown)
+    bus.open()
+    status_key = secrets.token_bytes(32)  # the children sign their status with it; up trusts no other
+    env = {**os.environ, STATUS_KEY_ENV: status_key.hex()}
+    monitor = Monitor(bus.session, args.device, shown, status_key)
     children: list[tuple[str, subprocess.Popen]] = []
     started = time.monotonic()
     failed = None
     try:
-        _start(procs, monitor, stop, children)
-        failed = _supervise(args, [n for n, _ in procs], monitor, stop, children, started)
+        _start(procs, monitor, stop, children, env)
+        failed = _supervise(args, bus, [n for n, _ in procs], monitor, stop, children, started)
     finally:
         codes = _stop(children)
         monitor.close()
-        rendezvous.close()
+        bus.close()
+    if monitor.forged:
+        print(f"imubus up: ignored {monitor.forged} status reports that none of its services signed", file=sys.stderr)
     bad = {n: c for n, c in codes.items() if c != 0}
     if bad:
         print(f"imubus up: unclean exit: {bad}", file=sys.stderr)

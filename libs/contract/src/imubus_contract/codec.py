@@ -10,6 +10,10 @@ MAGIC = b"IMUB"
 VERSION = 1
 _HEAD = struct.Struct("<4sBBHI")  # magic, version, kind, record size, record count
 HEADER_SIZE = _HEAD.size
+# A payload no receiver accepts: larger ones are refused unread (a batch of a few seconds at kHz
+# rates is far below; one huge payload must not stall a stage for seconds).
+MAX_RECORDS = 65_536
+MAX_PAYLOAD_BYTES = 4 * 1024 * 1024  # binary payloads; JSON status reports and replies likewise
 
 
 class CodecError(ValueError):
@@ -17,13 +21,27 @@ class CodecError(ValueError):
 
 
 def encode(kind: Kind, records: np.ndarray) -> bytes:
-    """Encode a batch of records (a 1-D array of the kind's dtype) into one payload."""
+    """Encode a batch of records (a 1-D array of the kind's dtype) into one payload (at most MAX_RECORDS)."""
     kind = Kind(kind)
     dtype = DTYPES[kind]
     records = np.asarray(records)
     if records.dtype != dtype or records.ndim != 1:
         raise TypeError(f"expected a 1-D array of the {kind.name} dtype, got {records.dtype} ndim={records.ndim}")
+    if len(records) > max_records(kind):
+        raise ValueError(f"{len(records)} {kind.name} records do not fit one payload (at most "
+                         f"{max_records(kind)}): split the batch with encode_split")
     return _HEAD.pack(MAGIC, VERSION, kind, dtype.itemsize, len(records)) + records.tobytes()
+
+
+def max_records(kind: Kind) -> int:
+    """The most records of a kind one payload may carry (MAX_RECORDS, or fewer if MAX_PAYLOAD_BYTES binds)."""
+    return min(MAX_RECORDS, (MAX_PAYLOAD_BYTES - HEADER_SIZE) // DTYPES[Kind(kind)].itemsize)
+
+
+def encode_split(kind: Kind, records: np.ndarray) -> list[bytes]:
+    """Encode a batch of any size as as few payloads as the limits allow."""
+    step = max_records(kind)
+    return [encode(kind, records[i:i + step]) for i in range(0, max(len(records), 1), step)]
 
 
 def decode(payload: bytes | bytearray | memoryview, expected: Kind | None = None) -> tuple[Kind, np.ndarray]:
@@ -31,6 +49,8 @@ def decode(payload: bytes | bytearray | memoryview, expected: Kind | None = None
     buf = memoryview(payload).cast("B")
     if len(buf) < HEADER_SIZE:
         raise CodecError(f"payload of {len(buf)} bytes is shorter than the {HEADER_SIZE}-byte header")
+    if len(buf) > MAX_PAYLOAD_BYTES:
+        raise CodecError(f"payload of {len(buf)} bytes is over the {MAX_PAYLOAD_BYTES}-byte limit")
     magic, version, kind, size, count = _HEAD.unpack_from(buf)
     if magic != MAGIC:
         raise CodecError(f"bad magic {bytes(magic)!r}, expected {MAGIC!r}")
@@ -45,7 +65,17 @@ def decode(payload: bytes | bytearray | memoryview, expected: Kind | None = None
     dtype = DTYPES[kind]
     if size != dtype.itemsize:
         raise CodecError(f"{kind.name} record size {size} bytes, expected {dtype.itemsize}")
+    if count > max_records(kind):
+        raise CodecError(f"{kind.name} payload of {count} records is over the {max_records(kind)}-record limit")
     if len(buf) != HEADER_SIZE + count * size:
         raise CodecError(f"{kind.name} payload of {len(buf)} bytes does not hold {count} records of {size} bytes")
     # A copy, so the records outlive the Zenoh buffer and are writable.
     return kind, np.frombuffer(buf, dtype=dtype, count=count, offset=HEADER_SIZE).copy()
+
+
+def payload_of(sample) -> bytes:
+    """A Zenoh sample's payload as bytes, refused (CodecError) unread when over MAX_PAYLOAD_BYTES."""
+    size = len(sample.payload)
+    if size > MAX_PAYLOAD_BYTES:
+        raise CodecError(f"payload of {size} bytes on {sample.key_expr} is over the {MAX_PAYLOAD_BYTES}-byte limit")
+    return sample.payload.to_bytes()

@@ -1,6 +1,8 @@
 """Service runtime: session, liveliness token, status reports, counted errors, clean shutdown."""
 
 import argparse
+import hashlib
+import hmac
 import json
 import logging
 import math
@@ -17,6 +19,7 @@ import zenoh
 from . import keys, session, stopping
 
 DEFAULT_DEVICE = "imu0"
+STATUS_KEY_ENV = "IMUBUS_STATUS_KEY"  # hex; a supervisor's secret that its children sign their status with
 _LOG_EVERY_S = 5.0  # repeated errors of one reason are logged at most this often
 
 
@@ -124,6 +127,7 @@ class Service:
         self._started = time.monotonic()
         self._prev = (self._started, Counter())
         self._thread: threading.Thread | None = None
+        self._status_key = bytes.fromhex(os.environ.get(STATUS_KEY_ENV, ""))
 
     # -- lifetime -------------------------------------------------------------------------------
     def __enter__(self) -> "Service":
@@ -218,7 +222,10 @@ class Service:
         return report
 
     def _publish_status(self) -> None:
-        self._status_pub.put(json.dumps(self.status()), encoding=zenoh.Encoding.APPLICATION_JSON)
+        report = self.status()
+        if self._status_key:
+            report = sign(report, self._status_key)
+        self._status_pub.put(json.dumps(report), encoding=zenoh.Encoding.APPLICATION_JSON)
 
     def _report_loop(self) -> None:
         while not self.stop_event.wait(self.args.status_period):
@@ -226,3 +233,19 @@ class Service:
                 self._publish_status()
             except Exception as e:  # a failed report must not take the service down
                 self.log.warning("status report failed: %s", e)
+
+
+def _digest(report: dict, key: bytes) -> str:
+    body = json.dumps({k: v for k, v in report.items() if k != "signature"}, sort_keys=True, separators=(",", ":"))
+    return hmac.new(key, body.encode(), hashlib.sha256).hexdigest()
+
+
+def sign(report: dict, key: bytes) -> dict:
+    """The report with a "signature": HMAC-SHA256 of its canonical JSON under key."""
+    return {**report, "signature": _digest(report, key)}
+
+
+def signed_by(report: dict, key: bytes) -> bool:
+    """Whether the report carries a valid signature under key (a forged status does not)."""
+    signature = report.get("signature")
+    return isinstance(signature, str) and hmac.compare_digest(signature, _digest(report, key))

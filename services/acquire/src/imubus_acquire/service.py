@@ -256,7 +256,8 @@ def publish_serial(svc: Service, source: SerialSource) -> None:
                 if first:
                     batch["flags"][0] |= RESTART  # the stream begins: downstream can tell a restart from a loss
                     first = False
-                raw_pub.put(codec.encode(Kind.RAW, batch))
+                for payload in codec.encode_split(Kind.RAW, batch):  # a big burst: several payloads
+                    raw_pub.put(payload)
             for name, value in source.counters().items():
                 if value != reported.get(name, 0):
                     svc.count(name, value - reported.get(name, 0))

@@ -271,7 +271,7 @@ def run(args: argparse.Namespace, profile: Profile, still: StillLimits, calibrat
         def on_raw(sample: zenoh.Sample) -> None:
             nonlocal started
             try:
-                _, raw = codec.decode(sample.payload.to_bytes(), expected=messages.Kind.RAW)
+                _, raw = codec.decode(codec.payload_of(sample), expected=messages.Kind.RAW)
             except codec.CodecError as e:
                 svc.drop("decode", str(e))
                 return

@@ -176,7 +176,7 @@ class BusSource:
 
     def _on_sample(self, sample) -> None:
         try:
-            kind, batch = codec.decode(sample.payload.to_bytes())
+            kind, batch = codec.decode(codec.payload_of(sample))
         except CodecError:
             self.undecodable += 1
             return

@@ -220,7 +220,7 @@ def serve(args, filters: list[Filter]) -> int:
             if closed.is_set():
                 return
             try:
-                _, batch = codec.decode(sample.payload.to_bytes(), expected=Kind.CALIBRATED)
+                _, batch = codec.decode(codec.payload_of(sample), expected=Kind.CALIBRATED)
             except CodecError as e:
                 svc.drop("decode", str(e))
                 return

@@ -44,8 +44,10 @@ def build_parser():
     p.add_argument("--web-port", type=port_number, default=DEFAULT_WEB_PORT, help="HTTP port of the web viewer (web mode)")
     p.add_argument("--grpc-port", type=port_number, default=DEFAULT_GRPC_PORT,
                    help="port of the rerun gRPC server the viewer reads from (web and spawn modes)")
-    p.add_argument("--bind", default="0.0.0.0", metavar="ADDRESS",
-                   help="address the web viewer and gRPC server listen on (web mode); 127.0.0.1 keeps them local")
+    p.add_argument("--bind", default="127.0.0.1", metavar="ADDRESS",
+                   help="address the web viewer and gRPC server listen on (web mode); 0.0.0.0 opens them to "
+                        "every network, with no authentication: prefer an SSH tunnel, or viz on the laptop as a "
+                        "monitor of the robot's router (docs/deployment.md)")
     p.add_argument("--connect", default=DEFAULT_CONNECT, metavar="URL",
                    help="rerun viewer to stream to (grpc mode), rerun+http://HOST:PORT/proxy")
     p.add_argument("--queue-size", type=int, default=1024, metavar="BATCHES",
@@ -279,7 +281,9 @@ def main(argv=None) -> int:
 
         def on_sample(sample) -> None:
             try:
-                q.put_nowait((str(sample.key_expr), sample.payload.to_bytes()))
+                q.put_nowait((str(sample.key_expr), codec.payload_of(sample)))
+            except codec.CodecError as e:
+                svc.drop("oversized", str(e))
             except queue.Full:
                 svc.drop("queue_full", f"drawing falls behind; queue of {args.queue_size} batches is full")
 
