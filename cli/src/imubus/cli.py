@@ -2,6 +2,7 @@
 
 import sys
 
+from imubus_contract import secure as secure_cli
 from imubus_contract.service import ArgumentParser
 
 from imubus_record import service as record
@@ -21,6 +22,9 @@ def build_parser() -> ArgumentParser:
     _add_record(commands)
     info.add_parser(commands)
     evaluate.add_parser(commands)
+    # Listed here; its command line is secure_cli's own (see main).
+    commands.add_parser("secure", help="write a secured deployment: CA, certificates, credentials, Zenoh configs "
+                        "per role (imubus secure init --help)", add_help=False)
     return parser
 
 
@@ -35,8 +39,10 @@ def _add_record(commands) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """Dispatch `imubus <command> ...`; returns the exit code."""
-    parser = build_parser()
     argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["secure"]:
+        return secure_cli.main(argv[1:])
+    parser = build_parser()
     args = parser.parse_args(argv)
     args.argv = argv  # the command as typed, for the reports that say how they were made
     if args.command is None:

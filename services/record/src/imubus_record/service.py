@@ -13,7 +13,7 @@ from pathlib import Path
 
 import zenoh
 
-from imubus_contract import keys
+from imubus_contract import codec, keys
 from imubus_contract.recording import COMPRESSIONS, FLUSH_S
 from imubus_contract.service import Service, make_parser, positive_float
 
@@ -171,7 +171,12 @@ def run(args: argparse.Namespace) -> int:
 
         def enqueue(sample: zenoh.Sample) -> None:
             arrival = time.time_ns()
-            if not inbox.put((str(sample.key_expr), sample.payload.to_bytes(), arrival, sample.encoding)):
+            try:
+                payload = codec.payload_of(sample)
+            except codec.CodecError as e:
+                svc.drop("oversized", str(e))
+                return
+            if not inbox.put((str(sample.key_expr), payload, arrival, sample.encoding)):
                 svc.drop("queue_full", f"writing falls behind; the queue of {args.queue_size} payloads is full")
 
         def only_new(earlier: list[zenoh.KeyExpr]):
