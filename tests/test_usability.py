@@ -75,3 +75,11 @@ def test_calibrate_says_where_it_saves_calibrations(rendezvous, tmp_path):
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
     assert f"new calibrations are saved in {tmp_path / 'cals'}" in proc.stderr
+
+
+@pytest.mark.parametrize("module", ["imubus_acquire", "imubus_calibrate", "imubus_fuse", "imubus_viz", "imubus_record"])
+def test_a_bad_device_name_is_one_line_not_a_traceback(module):
+    extra = ["out.mcap"] if module == "imubus_record" else []
+    proc = subprocess.run([sys.executable, "-m", module, "--device", "a/b", *extra], capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "invalid device 'a/b'" in proc.stderr

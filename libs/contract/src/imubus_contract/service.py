@@ -79,9 +79,19 @@ def port_number(text: str) -> int:
     return value
 
 
+def device_name(text: str) -> str:
+    """An argparse type: one key chunk of letters, digits, '_', '-' or '.' (no wildcard)."""
+    if text == keys.ANY:
+        raise argparse.ArgumentTypeError("a service needs a concrete device name, not a wildcard")
+    try:
+        return keys.check_name(text, "device")
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
 def add_device_argument(parser) -> None:
     """--device NAME, defaulting to $IMUBUS_DEVICE, else imu0."""
-    parser.add_argument("--device", default=os.environ.get("IMUBUS_DEVICE", DEFAULT_DEVICE),
+    parser.add_argument("--device", type=device_name, default=os.environ.get("IMUBUS_DEVICE", DEFAULT_DEVICE),
                         help="device name, the <device> in imu/<device>/... (env IMUBUS_DEVICE; "
                              "default %(default)s)")
 
