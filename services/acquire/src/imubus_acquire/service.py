@@ -1,7 +1,8 @@
 """The acquire service: a source's samples onto imu/<device>/raw.
 
 sim: the simulated board, paced on an absolute schedule. serial: a real device on a serial
-port, one batch per read, so batching follows the device's bursts.
+port, one batch per read, so batching follows the device's bursts. replay: a recording (or a
+ROS 2 bag) back onto the live keys (replay.py).
 """
 
 import argparse
@@ -20,10 +21,13 @@ from .formats.csv_counts import DEFAULT_COLUMNS
 from .motion import SCRIPTS
 from .pacing import Schedule
 from .record import record_csv
+from .replay import publish_replay
+from .replay_input import STREAMS, ReplayInput, open_input
 from .serial_source import PortConfigError, SerialSource
 from .sim import DEFAULT_RATE_HZ, Simulator
 
-SOURCES = ("sim", "serial")
+SOURCES = ("sim", "serial", "replay")
+MAX = "max"  # --speed max: a replay as fast as its consumers take it
 _DETAIL_EVERY_S = 0.1  # the serial source's status detail is refreshed this often
 _WARN_EVERY_S = 5.0  # falling behind is logged at most this often
 _BOARD = BoardParams()
@@ -41,6 +45,17 @@ def _non_negative_float(text: str) -> float:
     if not math.isfinite(value) or value < 0:
         raise argparse.ArgumentTypeError(f"must be a non-negative number, got {text!r}")
     return value
+
+
+def speed_factor(text: str) -> float:
+    """An argparse type: a positive factor, or 'max' (math.inf)."""
+    if text.strip().lower() == MAX:
+        return math.inf
+    try:
+        return positive_float(text)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"expected a positive factor such as 0.5, 1 or 10, or {MAX}, "
+                                         f"got {text!r}") from None
 
 
 def _volt_pair(text: str) -> tuple[float, float]:
@@ -102,9 +117,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--source", choices=SOURCES, default="sim",
                    help="where samples come from; sim: a simulated Acc_Gyro board (LIS331AL + LPR550AL, "
                         "10-bit ADC) moving through a scripted 60 s motion that repeats; serial: a device on "
-                        "--port (no truth is published)")
+                        "--port (no truth is published); replay: the recording or ROS 2 bag --input")
     p.add_argument("--batch", type=_positive_int, default=1, metavar="N",
-                   help="samples per published message (sim; the serial source publishes one message per read)")
+                   help="samples per published message (sim, and replay of a ROS 2 bag; the serial source "
+                        "publishes one message per read, a replayed recording its recorded messages)")
+    p.add_argument("--speed", type=speed_factor, default=1.0, metavar="FACTOR",
+                   help="sim: run simulated time FACTOR times faster than the wall clock; replay: FACTOR times "
+                        "the recorded timing (0.5, 1, 10, ...), or max: as fast as the consumers take it, "
+                        "with no loss")
     p.add_argument("--wait-subscriber", type=float, default=5.0, metavar="SECONDS",
                    help="hold the first sample until a subscriber to the raw key appears, at most this long")
     p.add_argument("--record-csv", metavar="FILE",
@@ -141,9 +161,6 @@ def build_parser() -> argparse.ArgumentParser:
                      help="motion script; default: the 60 s tour of rotations and shaking; six-faces: each "
                           "face down in turn, held 5 s (for accel-6pos); axis-map: swings about Y, then "
                           "about X, between level rests (for axis-map)")
-    sim.add_argument("--speed", type=positive_float, default=1.0, metavar="FACTOR",
-                     help="run simulated time FACTOR times faster than the wall clock (--rate samples per "
-                          "simulated second, rate·FACTOR per wall-clock second)")
     sim.add_argument("--acc-offset", type=_triple, metavar="X,Y,Z",
                      default=",".join(f"{v:g}" for v in _BOARD.acc_offset_g),
                      help="accelerometer offset per axis, g (added to the reading); a list that starts with "
@@ -163,6 +180,26 @@ def build_parser() -> argparse.ArgumentParser:
                      default=",".join(str(v) for v in _BOARD.gyro_channel_invert),
                      help="extra sign of the XZ and YZ gyro channels, e.g. 1,-1 for a channel mounted flipped "
                           "(--gyro-invert=-1,1 when the list starts with a minus)")
+    rep = p.add_argument_group("replay source (docs/replay.md)")
+    rep.add_argument("--input", metavar="FILE",
+                     help="an imubus recording (MCAP), or a ROS 2 bag in MCAP (a file, or the directory "
+                          "ros2 bag record writes) whose sensor_msgs/msg/Imu topic is replayed as calibrated samples")
+    rep.add_argument("--streams", choices=STREAMS, default="auto",
+                     help="what to replay: raw (through calibrate and fuse, as on hardware), calibrated (into "
+                          "fuse only, for fusion-only comparisons); auto: raw when recorded, else calibrated")
+    rep.add_argument("--topic", metavar="TOPIC",
+                     help="the sensor_msgs/msg/Imu topic of a ROS 2 bag, e.g. /imu/data (default: its only one)")
+    rep.add_argument("--loop", action="store_true", help="start again from --start at the end, flagged RESTART")
+    rep.add_argument("--start", type=_non_negative_float, default=0.0, metavar="S",
+                     help="begin S seconds into the recording (recorded time after its first sample)")
+    rep.add_argument("--end", type=positive_float, metavar="S",
+                     help="stop S seconds into the recording (default: at its end)")
+    rep.add_argument("--window", type=_positive_int, default=64, metavar="N",
+                     help="flow control: at most N published messages not yet through every consumer (fuse "
+                          "and calibrate); keep it below fuse's --queue-batches")
+    rep.add_argument("--consumer-timeout", type=positive_float, default=30.0, metavar="SECONDS",
+                     help="flow control: a consumer that makes no progress for this long is not waited for any "
+                          "more, until it publishes again")
     return p
 
 
@@ -270,8 +307,23 @@ def publish_serial(svc: Service, source: SerialSource) -> None:
         raw_pub.undeclare()
 
 
-def configure(args: argparse.Namespace) -> SerialSource | Simulator:
+def configure(args: argparse.Namespace) -> SerialSource | Simulator | ReplayInput:
     """The source the options describe (a serial port is not opened yet); ValueError if they do not go together."""
+    if args.source != "replay":
+        given = [flag for flag, value in (("--input", args.input), ("--topic", args.topic), ("--loop", args.loop),
+                                          ("--start", args.start), ("--end", args.end)) if value]
+        if given:
+            raise ValueError(f"{', '.join(given)} go with --source replay")
+        if math.isinf(args.speed):
+            raise ValueError(f"--speed {MAX} goes with --source replay")
+    if args.source == "replay":
+        if args.input is None:
+            raise ValueError("--source replay needs --input FILE (an imubus recording or a ROS 2 bag in MCAP)")
+        if args.record_csv is not None:
+            raise ValueError("--record-csv records the simulator; it does not go with --source replay")
+        if args.end is not None and args.end <= args.start:
+            raise ValueError(f"--end {args.end:g} must come after --start {args.start:g}")
+        return open_input(args.input, args.streams, args.device, args.topic, args.batch)
     if args.source == "serial":
         if args.port is None:
             raise ValueError("--source serial needs --port PORT")
@@ -304,7 +356,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         with Service("acquire", args) as svc:
-            if isinstance(source, SerialSource):
+            if isinstance(source, ReplayInput):
+                publish_replay(svc, source, args, _await_subscriber)
+            elif isinstance(source, SerialSource):
                 publish_serial(svc, source)
             else:
                 publish_sim(svc, source, args.batch, args.speed)
