@@ -4,6 +4,7 @@ loses nothing."""
 
 import json
 import subprocess
+import sys
 import threading
 import time
 
@@ -11,7 +12,7 @@ import numpy as np
 import pytest
 
 from bus_recorder import BusRecorder, recorded
-from conftest import start_service, stop_service, wait_until
+from conftest import free_port, start_service, stop_service, wait_until
 from imubus_acquire.sim import Simulator
 from imubus_contract import codec, keys, recording
 from imubus_contract.messages import GAP, RESTART, Kind
@@ -268,3 +269,20 @@ def test_consumers_that_vanish_or_appear_neither_stall_nor_lose_the_replay(rende
     # From its first sample on, the second fuse got every one.
     assert joined["seq"].tolist() == list(range(int(joined["seq"][0]), 20_000))
     assert int(joined["seq"][0]) > att["seq"][restarts[1] - 1]  # it joined later in the replay
+
+
+def test_imubus_up_replays_a_recording_and_stops_when_it_ends(tmp_path):
+    path = _write_sim_recording(tmp_path / "r.mcap", "imu0", 10, 200.0)
+    port = str(free_port())
+    run = subprocess.run([sys.executable, "-m", "imubus", "up", "--source", "replay", "--input", str(path),
+                          "--speed", "max", "--viz", "none", "--zenoh-port", port, "--algorithm", "starlino",
+                          "--print-period", "0"], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert f"the replay of {path} is done" in run.stdout and "stopped cleanly" in run.stdout, run.stdout
+    assert "replay done: 2000 samples" in run.stderr
+    assert "fuse: stopped: {'samples': 2000" in run.stderr, run.stderr[-3000:]
+    bad = tmp_path / "bad.mcap"
+    bad.write_text("not a recording")
+    run = subprocess.run([sys.executable, "-m", "imubus", "up", "--source", "replay", "--input", str(bad),
+                          "--viz", "none", "--zenoh-port", port], capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2 and run.stderr.strip() == f"imubus up: error: acquire: {bad}: not an MCAP file"

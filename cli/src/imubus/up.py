@@ -37,7 +37,8 @@ SERVICES = ("acquire", "calibrate", "fuse", "viz")
 CLIS = {"acquire": acquire_cli, "calibrate": calibrate_cli, "fuse": fuse_cli, "viz": viz_cli}
 # The options of each service's own parser that `up` offers, by dest.
 PASSED_ON = {
-    "acquire": ("source", "rate", "batch", "port", "baud", "format", "columns", "nominal_rate"),
+    "acquire": ("source", "rate", "batch", "port", "baud", "format", "columns", "nominal_rate",
+                "input", "streams", "topic", "speed", "loop", "start", "end", "window"),
     "calibrate": ("profile", "profile_option", "calibration", "calibration_dir", "skip_zero_rate"),
     "fuse": ("algorithm", "param"),
     "viz": ("web_port", "grpc_port"),
@@ -243,6 +244,10 @@ def _supervise(args, names: list[str], monitor: Monitor, stop: threading.Event, 
     next_print = started + args.print_period
     while not stop.is_set():
         dead = next((n for n, p in children if p.poll() is not None), None)
+        if dead == "acquire" and args.source == "replay" and dict(children)[dead].returncode == 0:
+            # A replay that reached the end of its input: the pipeline has done its work.
+            print(f"imubus up: the replay of {args.input} is done; stopping", flush=True)
+            return None
         if dead:
             print(f"imubus up: {dead} exited with code {dict(children)[dead].returncode}; stopping", file=sys.stderr)
             return dead
