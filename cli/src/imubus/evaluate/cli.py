@@ -20,10 +20,17 @@ def add_parser(commands) -> None:
                     "90° off, the gyro-bias error where the true bias is known, and the speed. Recordings: "
                     "CSV files t,ax,ay,az,gx,gy,gz,qw,qx,qy,qz[,moving] (s, m/s², rad/s; the BROAD layout), "
                     "or raw simulator recordings (imubus-acquire --source sim --record-csv FILE), calibrated "
-                    "here with the calibrate package. Writes results.md, results.json and PNG plots to --out "
+                    "here with the calibrate package, or MCAP: imubus recordings with truth, and ROS 2 bags with a "
+                    "sensor_msgs/msg/Imu topic and a ground-truth orientation topic (geometry_msgs/msg/PoseStamped "
+                    "or QuaternionStamped, matched by header stamp). Writes results.md, results.json and PNG plots to --out "
                     "and prints the summary table.",
         formatter_class=HelpFormatter)
-    p.add_argument("recordings", nargs="+", metavar="RECORDING", help="CSV files to evaluate on")
+    p.add_argument("recordings", nargs="+", metavar="RECORDING",
+                   help="CSV files, MCAP recordings or ROS 2 bags (MCAP files or rosbag2 directories) to evaluate on")
+    p.add_argument("--topic", metavar="TOPIC", help="ROS 2 bags: the sensor_msgs/msg/Imu topic (default: the only one)")
+    p.add_argument("--truth-topic", metavar="TOPIC",
+                   help="ROS 2 bags: the ground-truth orientation topic, PoseStamped or QuaternionStamped "
+                        "(default: the only one); the IMU frame's orientation in an earth frame with z up")
     p.add_argument("--algorithm", default=ALL, metavar="NAME[,NAME...]",
                    help=f"algorithms to evaluate, comma-separated, or '{ALL}' for every registered one "
                         "(list them with imubus-fuse --list-algorithms)")
@@ -115,9 +122,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         specs = specs_from(args.algorithm, args.param)
         grids = [tune.parse_grid(g) for g in args.tune]
-        recordings = [loaders.load(p, args.raw_zero_rate, n)
+        recordings = [loaders.load(p, args.raw_zero_rate, n, args.topic, args.truth_topic)
                       for p, n in zip(args.recordings, _unique_names(args.recordings))]
-        train = [loaders.load(p, args.raw_zero_rate) for p in args.tune_on]
+        train = [loaders.load(p, args.raw_zero_rate, topic=args.topic, truth_topic=args.truth_topic)
+                 for p in args.tune_on]
     except ValueError as e:
         return fail(str(e))
     out = Path(args.out)

@@ -1,4 +1,5 @@
-"""Recordings with ground truth: BROAD-layout CSV files, and raw simulator recordings calibrated in-process."""
+"""Recordings with ground truth: BROAD-layout CSV files, raw simulator recordings calibrated in-process, and
+MCAP recordings (imubus's own, ROS 2 bags: mcap_loader)."""
 
 import csv
 from dataclasses import dataclass
@@ -76,11 +77,18 @@ def header(path: str | Path) -> list[str]:
         raise RecordingError(f"{path}: cannot open: {e.strerror}") from None
 
 
-def load(path: str | Path, raw_zero_rate_s: float = 2.0, name: str | None = None) -> Recording:
+def load(path: str | Path, raw_zero_rate_s: float = 2.0, name: str | None = None, topic: str | None = None,
+         truth_topic: str | None = None) -> Recording:
     """Read a recording; a raw simulator file (AdcRx... columns) is calibrated with its first
-    raw_zero_rate_s seconds as the zero-rate window (0: the datasheet zero rate, gyro offset left in)."""
+    raw_zero_rate_s seconds as the zero-rate window (0: the datasheet zero rate, gyro offset left in).
+    An MCAP file (or a rosbag2 directory) is read by mcap_loader; topic and truth_topic choose a ROS 2
+    bag's IMU and ground-truth topics."""
+    from . import mcap_loader
+
     path = Path(path)
     name = name or path.stem
+    if mcap_loader.is_mcap(path):
+        return mcap_loader.load(path, name, raw_zero_rate_s, topic, truth_topic)
     try:
         if RAW_MARKER in header(path):
             return _load_raw(path, name, raw_zero_rate_s)
