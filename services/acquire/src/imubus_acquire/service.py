@@ -48,8 +48,8 @@ def _non_negative_float(text: str) -> float:
 
 
 def speed_factor(text: str) -> float:
-    """An argparse type: a positive factor, or 'max' (math.inf)."""
-    if text.strip().lower() == MAX:
+    """An argparse type: a positive factor, or 'max' (math.inf; 'inf' too, as a parsed max prints itself)."""
+    if text.strip().lower() in (MAX, "inf"):
         return math.inf
     try:
         return positive_float(text)
