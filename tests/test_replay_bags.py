@@ -145,3 +145,15 @@ def test_a_broad_trial_as_a_ros2_bag_gives_through_live_vqf_the_error_eval_gives
               f"{scores[part]['rmse_deg']:.9f}° (difference {live[part]['rmse_deg'] - scores[part]['rmse_deg']:.1e}°)")
         assert live[part]["rmse_deg"] == pytest.approx(scores[part]["rmse_deg"], abs=1e-6)
         assert live[part]["n"] == scores[part]["n"]
+
+
+def test_a_bag_whose_imu_messages_all_lack_a_field_is_refused(tmp_path):
+    bag = Bag(tmp_path / "b.mcap")
+    for i in range(20):
+        t = STAMP_T0 + i * 5_000_000
+        bag.write("/imu", ros2.IMU, imu_message(t, [0, 0, 0], [0, 0, 9.81], no_gyro=True), t)
+    bag.close()
+    run = _run(["--input", str(bag.path)])
+    assert run.returncode == 2, run.stderr
+    assert run.stderr.strip().endswith("no usable sample: 20 messages on /imu, 0 kept; skipped: 20 "
+                                       "no_angular_velocity (see --help)"), run.stderr

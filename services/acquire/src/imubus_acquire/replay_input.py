@@ -167,6 +167,13 @@ def _open_bag(found: bags.Survey, streams: str, topic: str | None, batch: int) -
         raise ReplayError(str(e)) from None
     if chosen.messages == 0:
         raise ReplayError(f"{found.path}: topic {chosen.name} has no messages")
+    first = bags.Report(chosen.name)
+    try:
+        usable = next(bags.iter_imu(found.path, chosen, first, batch=1), None)  # reads on only past unusable ones
+    except bags.BagError as e:
+        raise ReplayError(str(e)) from None
+    if usable is None:
+        raise ReplayError(f"{found.path}: no usable sample: {first.describe()}")
     rin = ReplayInput(found.path, "ros2", "calibrated", topic=chosen, batch=batch)
     if found.problem:
         rin.problems.append(found.problem)
