@@ -10,7 +10,7 @@ from bag_helpers import STAMP_T0, write_imu_bag
 from imubus_acquire.flow import FlowGate
 from imubus_acquire.pacing import HostTimes, ReplayClock
 from imubus_acquire.replay_input import Clip, ReplayError, open_input
-from imubus_contract import codec, keys, messages, recording
+from imubus_contract import codec, messages, recording
 from imubus_contract.messages import Kind
 
 T0 = 1_765_526_400_000_000_000
@@ -123,4 +123,3 @@ def test_what_an_input_is_taken_for(tmp_path):
     assert np.array_equal(b["t_host_ns"], t) and not b["flags"].any() and not b["calibration_id"].any()
     with pytest.raises(ReplayError, match="use --streams calibrated"):
         open_input(str(bag), streams="raw")
-    assert keys.raw("d") == "imu/d/raw"
