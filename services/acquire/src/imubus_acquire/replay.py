@@ -263,9 +263,10 @@ def _run(svc: Service, rin: ReplayInput, args, pubs: dict, consumers: Consumers,
             if payload.kind in first:
                 records["flags"][0] |= RESTART  # each lap begins a stream: downstream starts afresh, not a loss
                 first.discard(payload.kind)
+            if stream:  # before the put: a fast consumer's answer may arrive before put() returns
+                consumers.sent(int(records["t_host_ns"][-1]))
             pubs[payload.kind].put(codec.encode(payload.kind, records))
             if stream:
-                consumers.sent(int(records["t_host_ns"][-1]))
                 samples += len(records)
                 published += len(records)
                 last_ns = recorded_end
