@@ -60,7 +60,8 @@ class Consumers:
         self.cond = threading.Condition()
         self.alive: set[str] = set()
         self.reported: set[str] = set()  # services whose status has been seen
-        self.keys_of: dict[str, set[str]] = {}  # service -> keys it announced
+        self.offered: dict[str, set[str]] = {}  # service -> keys its last status announced
+        self.keys_of: dict[str, set[str]] = {}  # service -> the keys of it waited for
         self.given_up = 0
         self.waited_s = 0.0
         dev = svc.device
@@ -91,37 +92,51 @@ class Consumers:
             return  # not a status report this watcher can read: its keys are awaited once they publish
         if service == self.svc.name:
             return
-        announced = set()
+        offered = set()
         algorithms = detail.get("algorithms") if isinstance(detail, dict) else None
         if isinstance(algorithms, dict):
-            announced = {a["key"] for a in algorithms.values() if isinstance(a, dict) and a.get("state") == "running"
-                         and isinstance(a.get("key"), str) and a["key"].startswith(self._prefix)}
+            offered = {a["key"] for a in algorithms.values() if isinstance(a, dict) and a.get("state") == "running"
+                       and isinstance(a.get("key"), str) and a["key"].startswith(self._prefix)}
         if service == "calibrate" and self.raw:
-            announced = {self._calibrated}
+            offered = {self._calibrated}
+        if report.get("state") == "stopped":
+            offered = set()
         with self.cond:
-            if report.get("state") == "stopped" or (self.raw and service != "calibrate" and "calibrate" not in self.alive):
-                announced = set()  # stopping, or nothing calibrates what it would fuse
             self.reported.add(service)
-            old = self.keys_of.get(service, set())
-            now = time.monotonic()
-            for k in old - announced:
-                self.gate.forget(k)
-            for k in announced - old:
-                self.gate.expect(k, now)
-            self.keys_of[service] = announced
+            self.offered[service] = offered
+            self._apply(service)
             self.cond.notify_all()
+
+    def _apply(self, service: str) -> None:
+        """Wait for the keys a service offers, those it no longer offers let go (call with the lock held)."""
+        wanted = self.offered.get(service, set())
+        if self.raw and service != "calibrate" and "calibrate" not in self.alive:
+            wanted = set()  # nothing calibrates what it would fuse
+        old = self.keys_of.get(service, set())
+        now = time.monotonic()
+        for k in old - wanted:
+            self.gate.forget(k)
+        for k in wanted - old:
+            self.gate.expect(k, now)
+        self.keys_of[service] = wanted
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         service = str(sample.key_expr).rsplit("/", 1)[-1]
         with self.cond:
             if sample.kind == zenoh.SampleKind.PUT:
                 self.alive.add(service)
+                if service == "calibrate":
+                    for other in list(self.offered):
+                        self._apply(other)  # fuse's keys, offered before calibrate was seen, now count
             else:
                 self.alive.discard(service)
                 self.reported.discard(service)
+                self.offered.pop(service, None)
                 gone = set(self.keys_of.pop(service, set()))
                 if service == "calibrate" and self.raw:
                     gone |= set(self.gate.consumers)  # nothing is calibrated any more: no output can follow
+                    for other in self.keys_of:
+                        self.keys_of[other] = set()
                 for k in gone:
                     self.gate.forget(k)
                 if gone:
