@@ -159,7 +159,12 @@ def run(args: argparse.Namespace) -> int:
                 svc.count("calibration_query_errors")
                 return
             sample = reply.ok
-            if not inbox.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns(), sample.encoding)):
+            try:
+                payload = codec.payload_of(sample)
+            except codec.CodecError as e:
+                svc.drop("oversized", str(e))
+                return
+            if not inbox.put((str(sample.key_expr), payload, time.time_ns(), sample.encoding)):
                 svc.drop("queue_full", "calibration reply: the queue is full")
 
         def ask_calibration() -> None:
