@@ -346,8 +346,8 @@ def test_a_full_disk_stops_the_recorder_with_one_line_and_a_readable_file(rendez
     (["new.mcap", "--keys", "imu/**/x**"], "--keys 'imu/**/x**' is not a Zenoh key expression"),
     (["new.mcap", "--max-duration", "0"], "argument --max-duration: must be a positive number, got '0'"),
     (["new.mcap", "--compression", "gzip"], "argument --compression: invalid choice: 'gzip'"),
-    (["new.mcap", "--device", "a/b"], "invalid --device 'a/b': use letters, digits"),
-    (["new.mcap", "--device", "*"], "--device: the recorder records one device"),
+    (["new.mcap", "--device", "a/b"], "argument --device: invalid device 'a/b': use letters, digits"),
+    (["new.mcap", "--device", "*"], "argument --device: a service needs a concrete device name, not a wildcard"),
 ])
 @pytest.mark.parametrize("command", [["-m", "imubus_record"], ["-m", "imubus", "record"]])
 def test_bad_command_lines_get_one_line_and_exit_code_2(tmp_path, argv, needle, command):

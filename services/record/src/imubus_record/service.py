@@ -65,9 +65,6 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
 
 def configure(args) -> None:
     """Check that the options go together and the recording can be made; ValueError if not."""
-    if args.device == keys.ANY:
-        raise ValueError("--device: the recorder records one device (name others' keys with --keys)")
-    keys.check_name(args.device, "--device")
     check_path(Path(args.output), split=args.max_duration is not None or args.max_size is not None)
     for expr in args.keys:
         try:
