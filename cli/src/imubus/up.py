@@ -16,27 +16,27 @@ import ctypes
 import json
 import os
 import secrets
+import shlex
+import shutil
 import signal
-import subprocess
 import sys
 import threading
 import time
 
-import numpy as np
 import zenoh
 from imubus_acquire import service as acquire_cli
 from imubus_calibrate import cli as calibrate_cli
-from imubus_contract import codec, keys, session, stopping
+from imubus_contract import keys, session, stopping
 from imubus_contract.secure import SecureError
-from imubus_contract.frames import roll_pitch_from_up
-from imubus_contract.messages import Kind
 from imubus_contract.service import (STATUS_KEY_ENV, HelpFormatter, UsageError, add_device_argument, port_number,
-                                     positive_float, raising_errors, signed_by)
+                                     positive_float, raising_errors, sign)
 from imubus_fuse import cli as fuse_cli
 from imubus_record import service as record_cli
 from imubus_viz import service as viz_cli
 
+from .monitor import WATCH_S, Monitor
 from .rendezvous import bus_for
+from .supervise import Backoff, Child, environment_for, exit_reason
 
 SERVICES = ("acquire", "calibrate", "fuse", "viz", "record")
 CLIS = {"acquire": acquire_cli, "calibrate": calibrate_cli, "fuse": fuse_cli, "viz": viz_cli, "record": record_cli}
@@ -50,7 +50,6 @@ PASSED_ON = {
 }
 DEFAULT_ZENOH_PORT = 7447
 START_TIMEOUT_S = 30.0  # a cold Python start of four processes on a small board takes a while
-STOP_TIMEOUT_S = 10.0
 
 
 def _addresses(text: str) -> list[str]:
@@ -108,10 +107,38 @@ def add_parser(commands) -> None:
     p.add_argument("--record", metavar="OUT.mcap",
                    help="also record every key of the device, from the first sample, into this MCAP file "
                         "(imubus-record, a consumer like viz: acquire waits for it)")
+    sup = p.add_argument_group("supervision", "a service that exits unexpectedly is started again, after "
+                               "0.5 s doubling to 10 s (back to 0.5 s after a minute of health)")
+    sup.add_argument("--max-restarts", type=_non_negative_int, default=Backoff.max_restarts, metavar="N",
+                     help="give up on a service after N restarts within --restart-window")
+    sup.add_argument("--restart-window", type=positive_float, default=Backoff.window_s, metavar="SECONDS",
+                     help="the window --max-restarts counts in")
+    sup.add_argument("--on-give-up", choices=["stop", "keep"], default="stop",
+                     help="when a service is given up on: stop everything, or keep the others running")
+    sup.add_argument("--remeasure-on-restart", action="store_true",
+                     help="a restarted calibrate measures the gyro zero again (the device must be still) instead "
+                          "of reloading the calibration in force")
+    ext = p.add_argument_group("foreign fusion", "fusion services of your own, run under the same supervision "
+                               "(docs/operations.md)")
+    ext.add_argument("--fuse-command", action="append", default=[], metavar="CMD",
+                     help="run this command beside the built-in fuse (repeatable), with the device and Zenoh "
+                          "settings in its environment (IMUBUS_DEVICE, IMUBUS_ZENOH_*)")
+    ext.add_argument("--no-fuse", action="store_true",
+                     help="do not run the built-in fuse (a --fuse-command takes its place)")
     for name in SERVICES:
         group = p.add_argument_group(name, f"passed on to imubus-{name} (see imubus-{name} --help)")
         _borrow(group, CLIS[name].build_parser(), PASSED_ON[name])
     p.set_defaults(run=run)
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must not be negative, got {value}")
+    return value
 
 
 def _to_argv(action: argparse.Action, value) -> list[str]:
@@ -135,7 +162,8 @@ def plan(args: argparse.Namespace, zenoh_argv: list[str] | None = None,
     common = ["--device", args.device, "--log-level", args.log_level] + zenoh_argv
     procs = []
     for name in SERVICES:
-        if (name == "viz" and args.viz == "none") or (name == "record" and not args.record):
+        if (name == "viz" and args.viz == "none") or (name == "record" and not args.record) \
+                or (name == "fuse" and args.no_fuse):
             continue
         actions = {a.dest: a for a in parser_of(name)._actions}
         argv = [word for dest in PASSED_ON[name] if getattr(args, dest) != actions[dest].default
@@ -166,6 +194,14 @@ def check(procs, given: argparse.Namespace | None = None) -> None:
             CLIS[name].configure(args)
         except (UsageError, ValueError) as e:
             raise UsageError(f"{name}: {e}") from None
+    for command in given.fuse_command if given is not None else ():
+        try:
+            words = shlex.split(command)
+        except ValueError as e:
+            raise UsageError(f"--fuse-command {command!r}: {e}") from None
+        if not words or shutil.which(words[0]) is None:
+            raise UsageError(f"--fuse-command {command!r}: {words[0] if words else 'nothing'} is not a program "
+                             "found on the PATH")
 
 
 def _die_with_parent() -> None:
@@ -178,125 +214,113 @@ def _die_with_parent() -> None:
         pass
 
 
-class Monitor:
-    """Watches the pipeline over Zenoh: which services are alive and the latest attitude."""
-
-    def __init__(self, sess: zenoh.Session, device: str, algorithm: str, status_key: bytes):
-        self.algorithm = algorithm
-        self.status_key = status_key
-        self.forged = 0  # status reports not signed by up's own children: ignored
-        self.alive: set[str] = set()
-        self.latest: dict[str, np.ndarray] = {}
-        self.status: dict[str, dict] = {}
-        self._lock = threading.Lock()
-        self._subs = [
-            sess.liveliness().declare_subscriber(keys.alive(device, "*"), self._on_alive, history=True),
-            sess.declare_subscriber(keys.attitude(device, algorithm), self._on_data),
-            sess.declare_subscriber(keys.truth(device), self._on_data),
-            sess.declare_subscriber(keys.status(device, "*"), self._on_status),
-        ]
-
-    def _on_alive(self, sample: zenoh.Sample) -> None:
-        service = str(sample.key_expr).rsplit("/", 1)[-1]
-        with self._lock:
-            (self.alive.add if sample.kind == zenoh.SampleKind.PUT else self.alive.discard)(service)
-
-    def _on_data(self, sample: zenoh.Sample) -> None:
-        try:
-            kind, batch = codec.decode(codec.payload_of(sample))
-        except codec.CodecError:
-            return  # the services count malformed payloads; the monitor only displays
-        if len(batch):
-            with self._lock:
-                self.latest[kind.name] = batch[-1]
-
-    def _on_status(self, sample: zenoh.Sample) -> None:
-        try:
-            report = json.loads(codec.payload_of(sample))
-            if not signed_by(report, self.status_key):
-                self.forged += 1  # not from a child of this up: another process may publish anything
-                return
-            with self._lock:
-                self.status[report["service"]] = report
-        except (ValueError, KeyError, TypeError, AttributeError):
-            pass
-
-    def line(self) -> str:
-        """One human line: latest fused roll/pitch against the truth, and the raw sample rate."""
-        with self._lock:
-            att, truth = self.latest.get(Kind.ATTITUDE.name), self.latest.get(Kind.TRUTH.name)
-            acq = self.status.get("acquire", {})
-        if att is None:
-            return f"waiting for attitude ({self.algorithm})..."
-        text = f"{self.algorithm} t={att['t_sensor_ns'] / 1e9:7.2f}s  roll {np.degrees(att['roll']):7.1f}°  " \
-               f"pitch {np.degrees(att['pitch']):7.1f}°"
-        if truth is not None:
-            r, p = roll_pitch_from_up(truth["up"])
-            text += f"   (truth roll {np.degrees(r):7.1f}°  pitch {np.degrees(p):7.1f}°)"
-        rate = acq.get("rates_hz", {}).get("samples_published")
-        text += f"   raw {rate:.0f} Hz" if rate else ""
-        detail = acq.get("detail", {})
-        if detail.get("source") == "serial" and detail.get("state") != "connected":
-            text += f"   serial port {detail.get('state')} for {detail.get('outage_s', 0):.1f} s"
-        return text
-
-    def close(self) -> None:
-        for s in self._subs:
-            s.undeclare()
+def children_of(procs, args, zenoh_argv: list[str], env: dict) -> list[Child]:
+    """The supervised children: the services, then any --fuse-command (the device and Zenoh settings in
+    its environment)."""
+    children = [Child(name, [sys.executable, "-m", f"imubus_{name}", *argv], env, _die_with_parent)
+                for name, argv in procs]
+    foreign_env = environment_for(zenoh_argv, args.device, env)
+    for i, command in enumerate(args.fuse_command, 1):
+        children.append(Child(f"fuse-command-{i}", shlex.split(command), foreign_env, _die_with_parent))
+    return children
 
 
-def _stop(children: list[tuple[str, subprocess.Popen]]) -> dict[str, int]:
-    """Stop the processes in pipeline order (SIGINT, then SIGKILL after a timeout); their exit codes."""
-    codes = {}
-    for name, proc in children:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(STOP_TIMEOUT_S)
-            except subprocess.TimeoutExpired:
-                print(f"imubus up: {name} did not stop within {STOP_TIMEOUT_S:.0f} s; killing it", file=sys.stderr)
-                proc.kill()
-                proc.wait()
-        codes[name] = proc.returncode
-    return codes
+def restart_command(child: Child, monitor: Monitor, args) -> list[str]:
+    """The command a child restarts with: calibrate reloads the calibration in force rather than
+    measure a new zero while the device may be moving (unless --remeasure-on-restart)."""
+    if child.name != "calibrate" or args.remeasure_on_restart:
+        return child.command
+    detail = monitor.status.get("calibrate", {}).get("detail", {})
+    extra = ["--calibration", detail["calibration_file"]] if detail.get("calibration_file") else []
+    if extra or detail.get("zero_rate") != "measuring":
+        extra.append("--skip-zero-rate")
+    return child.command + extra
 
 
-def _await(condition, timeout_s: float, stop: threading.Event, children) -> None:
-    """Wait until condition() holds, the timeout passes, a stop is asked for or a child dies."""
-    deadline = time.monotonic() + timeout_s
-    while not condition() and time.monotonic() < deadline and not stop.is_set():
-        if any(p.poll() is not None for _, p in children):
-            return
-        stop.wait(0.05)
-
-
-def _start(procs, monitor: Monitor, stop: threading.Event, children: list, env: dict) -> None:
-    """Start the consumers first and the source once they are all subscribed, so nothing is missed."""
-    consumers = {name for name, _ in procs if name != "acquire"}
-    for name, argv in reversed(procs):
-        if name == "acquire":
-            _await(lambda: consumers <= monitor.alive, START_TIMEOUT_S, stop, children)
+def _start(children: list[Child], monitor: Monitor, stop: threading.Event) -> None:
+    """Start the consumers first and the source once every service among them is subscribed."""
+    consumers = {c.name for c in children if c.name in SERVICES and c.name != "acquire"}
+    deadline = time.monotonic() + START_TIMEOUT_S
+    for child in sorted(children, key=lambda c: c.name == "acquire"):
+        if child.name == "acquire":
+            while not stop.is_set() and time.monotonic() < deadline and not consumers <= monitor.alive \
+                    and not any(c.exited() for c in children):
+                stop.wait(0.05)
         if stop.is_set():
             return
-        command = [sys.executable, "-m", f"imubus_{name}"] + argv
-        children.insert(0, (name, subprocess.Popen(command, preexec_fn=_die_with_parent, env=env)))
+        child.start(time.monotonic())
 
 
-def _supervise(args, bus, names: list[str], monitor: Monitor, stop: threading.Event, children,
-               started: float) -> str | None:
-    """Report progress until a stop, --duration, or a failure; returns what failed, if anything."""
+class Supervisor:
+    """Keeps up's children running: restarts with back-off, gives up after too many, reports on status/up."""
+
+    def __init__(self, args, bus, children: list[Child], monitor: Monitor, status_key: bytes):
+        self.args, self.bus, self.children, self.monitor = args, bus, children, monitor
+        self.policy = Backoff(max_restarts=args.max_restarts, window_s=args.restart_window)
+        self.status_key = status_key
+        self.started = time.monotonic()
+        self._pub = bus.session.declare_publisher(keys.status(args.device, "up"))
+        self._next_report = 0.0
+
+    def _report(self, now: float) -> None:
+        """up's own status report: each child's state and restarts (signed like its children's)."""
+        self._next_report = now + 1.0
+        report = {"service": "up", "device": self.args.device, "pid": os.getpid(), "state": "running",
+                  "uptime_s": round(now - self.started, 3), "time_ns": time.time_ns(),
+                  "counters": {f"restarts_{c.name}": c.total_restarts for c in self.children},
+                  "rates_hz": {}, "detail": {"services": {c.name: c.report() for c in self.children},
+                                             "forged_status_ignored": self.monitor.forged}}
+        self._pub.put(json.dumps(sign(report, self.status_key)), encoding=zenoh.Encoding.APPLICATION_JSON)
+
+    def step(self, now: float) -> str | None:
+        """Restart what exited, start what is due; the name of a child given up on that ends the run."""
+        for child in self.children:
+            if child.exited():
+                if not child.schedule(now, self.policy):
+                    keep = self.args.on_give_up == "keep"
+                    print(f"imubus up: giving up on {child.name}: {exit_reason(child.last_exit)}, after "
+                          f"{len(child.restarts)} restarts within {self.policy.window_s:g} s; "
+                          f"{'the others carry on' if keep else 'stopping everything'}", file=sys.stderr, flush=True)
+                    if not keep:
+                        return child.name
+                    continue
+                print(f"imubus up: {child.name} {exit_reason(child.last_exit)}; restarting it in "
+                      f"{child.delay_s:g} s (restart {len(child.restarts) + 1}, at most {self.policy.max_restarts} "
+                      f"within {self.policy.window_s:g} s)", file=sys.stderr, flush=True)
+            elif child.due(now):
+                child.command = restart_command(child, self.monitor, self.args)
+                child.restart(now)
+                print(f"imubus up: {child.name} started again (pid {child.proc.pid})", file=sys.stderr, flush=True)
+        if now >= self._next_report:
+            self._report(now)
+        if all(c.state == "gave_up" for c in self.children):
+            return "everything"
+        return None
+
+    def gone(self) -> list[str]:
+        """The services whose liveliness token is not there (dead, restarting or given up on)."""
+        return [c.name for c in self.children if c.name in SERVICES and not self.monitor.is_alive(c.name)]
+
+    def close(self) -> None:
+        self._pub.undeclare()
+
+
+def _supervise(args, supervisor: Supervisor, stop: threading.Event) -> str | None:
+    """Report progress and keep the children running until a stop, --duration or a give-up; what failed."""
     announced = False
+    names = [c.name for c in supervisor.children if c.name in SERVICES]
+    started = supervisor.started
     next_print = started + args.print_period
+    monitor = supervisor.monitor
     while not stop.is_set():
-        dead = next((n for n, p in children if p.poll() is not None), None)
-        if dead:
-            print(f"imubus up: {dead} exited with code {dict(children)[dead].returncode}; stopping", file=sys.stderr)
-            return dead
         now = time.monotonic()
+        failed = supervisor.step(now)
+        if failed:
+            return failed
         if not announced and set(names) <= monitor.alive:
             announced = True
             print(f"imubus up: {', '.join(names)} running on device {args.device!r} after {now - started:.1f} s; "
-                  f"{bus.describe()}", flush=True)
+                  f"{supervisor.bus.describe()}", flush=True)
             if args.rrd:
                 print(f"imubus up: recording to {os.path.abspath(args.rrd)}", flush=True)
             if args.record:
@@ -306,9 +330,11 @@ def _supervise(args, bus, names: list[str], monitor: Monitor, stop: threading.Ev
             missing = ", ".join(sorted(set(names) - monitor.alive))
             print(f"imubus up: {missing} not up after {START_TIMEOUT_S:.0f} s; stopping", file=sys.stderr)
             return missing
+        if args.print_period > 0 and now >= next_print - WATCH_S:
+            monitor.watch()  # follow the data only for the moment before a line
         if args.print_period > 0 and now >= next_print:
             next_print = now + args.print_period
-            print(f"imubus up: {monitor.line()}", flush=True)
+            print(f"imubus up: {monitor.line(supervisor.gone() if announced else [])}", flush=True)
         if args.duration is not None and now - started >= args.duration:
             return None
         stop.wait(0.1)
@@ -316,7 +342,7 @@ def _supervise(args, bus, names: list[str], monitor: Monitor, stop: threading.Ev
 
 
 def run(args: argparse.Namespace) -> int:
-    """Start the pipeline, report where to look, stop it cleanly; 0 when every service stopped cleanly."""
+    """Start the pipeline, report where to look, keep it running, stop it cleanly; 0 when all stopped cleanly."""
     stop = threading.Event()
     for sig in stopping.SIGNALS:
         signal.signal(sig, lambda *_: stop.set())
@@ -329,26 +355,30 @@ def run(args: argparse.Namespace) -> int:
     except (UsageError, SecureError) as e:
         print(f"imubus up: error: {e}", file=sys.stderr)
         return 2
-    shown = fuse_cli.algorithm_names(args.algorithm)[0]
+    shown = fuse_cli.algorithm_names(args.algorithm)[0] if not args.no_fuse else None
     bus.open()
     status_key = secrets.token_bytes(32)  # the children sign their status with it; up trusts no other
     env = {**os.environ, STATUS_KEY_ENV: status_key.hex()}
     monitor = Monitor(bus.session, args.device, shown, status_key)
-    children: list[tuple[str, subprocess.Popen]] = []
-    started = time.monotonic()
+    children = children_of(procs, args, bus.service_argv(), env)
+    supervisor = Supervisor(args, bus, children, monitor, status_key)
     failed = None
     try:
-        _start(procs, monitor, stop, children, env)
-        failed = _supervise(args, bus, [n for n, _ in procs], monitor, stop, children, started)
+        _start(children, monitor, stop)
+        failed = _supervise(args, supervisor, stop)
     finally:
-        codes = _stop(children)
+        codes = {c.name: c.stop() for c in children}  # in pipeline order: the sources first
+        supervisor.close()
         monitor.close()
         bus.close()
     if monitor.forged:
         print(f"imubus up: ignored {monitor.forged} status reports that none of its services signed", file=sys.stderr)
-    bad = {n: c for n, c in codes.items() if c != 0}
+    restarts = {c.name: c.total_restarts for c in children if c.total_restarts}
+    if restarts:
+        print(f"imubus up: restarts: {', '.join(f'{n} {k}' for n, k in restarts.items())}", file=sys.stderr)
+    bad = {n: c for n, c in codes.items() if c not in (0, None)}
     if bad:
         print(f"imubus up: unclean exit: {bad}", file=sys.stderr)
     else:
-        print(f"imubus up: all {len(codes)} services stopped cleanly", flush=True)
+        print(f"imubus up: all {len(children)} services stopped cleanly", flush=True)
     return 1 if failed or bad else 0
