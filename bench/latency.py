@@ -2,8 +2,8 @@
 
   python bench/latency.py [--rate 200] [--seconds 10] [--batch 1] [--secure]
 
-Chain "pipeline": acquire (simulator) -> calibrate -> fuse, each a real process, and this script
-subscribed to imu/<device>/attitude/starlino. Chain "bare": bench/zenoh_hop.py as a source and two
+Chain "pipeline": acquire (simulator) -> calibrate -> fuse (--algorithm, the default one unless
+told), each a real process, and this script subscribed to its attitude key. Chain "bare": bench/zenoh_hop.py as a source and two
 pass-through relays, and this script subscribed to the last relay's key. Both chains make three
 Zenoh hops, run one after the other on loopback as peers with multicast off, meeting at a
 rendezvous this script's own session listens on. Latency of a sample = time.time_ns() on arrival
@@ -93,16 +93,19 @@ class Result:
     p99_ms: float = float("nan")
     max_ms: float = float("nan")
     cpu_us: float = float("nan")  # CPU of the chain's processes per sample, µs
+    stages: dict = field(default_factory=dict)  # process name -> (µs per sample, share of one core)
     error: str | None = None
 
     @classmethod
-    def of(cls, name: str, seq: np.ndarray, lat_ns: np.ndarray, cpu_s: float) -> "Result":
+    def of(cls, name: str, seq: np.ndarray, lat_ns: np.ndarray, cpu_s: dict, seconds: float) -> "Result":
         if lat_ns.size == 0:
             return cls(name, error="no samples in the measurement window")
         ms = lat_ns / 1e6
         p50, p99 = np.percentile(ms, [50, 99])
         lost = int(seq.max() - seq.min() + 1 - np.unique(seq).size)
-        return cls(name, int(ms.size), lost, float(p50), float(p99), float(ms.max()), cpu_s / ms.size * 1e6)
+        stages = {proc: (c / ms.size * 1e6, c / seconds) for proc, c in cpu_s.items()}
+        return cls(name, int(ms.size), lost, float(p50), float(p99), float(ms.max()),
+                   sum(cpu_s.values()) / ms.size * 1e6, stages)
 
 
 def cpu_seconds(pid: int) -> float:
@@ -132,9 +135,9 @@ class Processes:
                                     env=env, cwd=self.log_dir, start_new_session=True)
         self.children.append((name, proc, path))
 
-    def cpu_seconds(self) -> float:
-        """CPU time all children have used so far, s."""
-        return sum(cpu_seconds(p.pid) for _, p, _ in self.children)
+    def cpu_seconds(self) -> dict[str, float]:
+        """CPU time each child has used so far, s."""
+        return {name: cpu_seconds(p.pid) for name, p, _ in self.children}
 
     def dead(self) -> list[str]:
         """Names and exit codes of children that have exited."""
@@ -169,20 +172,30 @@ class Processes:
         return "\n".join(parts)
 
 
-def pipeline_commands(args, zenoh_flags: list[str]) -> tuple[str, list[tuple[str, list[str]]], object]:
-    """(key to subscribe, [(name, argv)], payload decoder) of the imubus pipeline."""
-    py, common = sys.executable, ["--device", args.device, *zenoh_flags]
-    cmds = [
-        ("acquire", [py, "-m", "imubus_acquire", "--source", "sim", "--rate", str(args.rate),
-                     "--batch", str(args.batch), *common]),
-        ("calibrate", [py, "-m", "imubus_calibrate", "--profile", "acc_gyro", *common]),
-        ("fuse", [py, "-m", "imubus_fuse", "--algorithm", "starlino", *common]),
-    ]
+def pipeline_commands(algorithm: str):
+    """The builder of the imubus pipeline chain fusing with `algorithm` (a name, a list, or 'all')."""
+    from imubus_fuse import filters
 
-    def decode(payload: bytes) -> np.ndarray:
-        return codec.decode(payload, messages.Kind.ATTITUDE)[1]
+    names = filters.names() if algorithm == "all" else algorithm.split(",")
 
-    return keys.attitude(args.device, "starlino"), cmds, decode
+    def build(args, zenoh_flags: list[str]) -> tuple[str, list[tuple[str, list[str]]], object]:
+        """(key to subscribe, [(name, argv)], payload decoder) of the imubus pipeline."""
+        py, common = sys.executable, ["--device", args.device, *zenoh_flags]
+        cmds = [
+            ("acquire", [py, "-m", "imubus_acquire", "--source", "sim", "--rate", str(args.rate),
+                         "--batch", str(args.batch), *common]),
+            ("calibrate", [py, "-m", "imubus_calibrate", "--profile", "acc_gyro", *common]),
+            ("fuse", [py, "-m", "imubus_fuse", "--algorithm", algorithm, *common]),
+        ]
+
+        def decode(payload: bytes) -> np.ndarray:
+            return codec.decode(payload, messages.Kind.ATTITUDE)[1]
+
+        # The last algorithm's key: the one a sample reaches last when several run side by side.
+        return keys.attitude(args.device, names[-1]), cmds, decode
+
+    build.algorithms = len(names)
+    return build
 
 
 def bare_commands(args, zenoh_flags: list[str]) -> tuple[str, list[tuple[str, list[str]]], object]:
@@ -239,12 +252,12 @@ def measure(name: str, build, args, secure_dir: Path | None = None) -> Result:
     if collector.errors:
         log(f"{name}: {collector.errors} payloads failed to decode")
     start_ns, end_ns, cpu_s = window
-    result = Result.of(name, *collector.window(start_ns, end_ns), cpu_s)
+    result = Result.of(name, *collector.window(start_ns, end_ns), cpu_s, (end_ns - start_ns) / 1e9)
     log(f"{name}: {result.samples} samples measured")
     return result
 
 
-def run_chain(name: str, cmds, collector: Collector, procs: Processes, args) -> tuple[int, int, float] | str:
+def run_chain(name: str, cmds, collector: Collector, procs: Processes, args) -> tuple[int, int, dict] | str:
     """Start the chain, wait for data, let it run, stop it; the window (ns) and its CPU (s), or why it failed."""
     try:
         for proc_name, argv in cmds:
@@ -268,7 +281,8 @@ def run_chain(name: str, cmds, collector: Collector, procs: Processes, args) -> 
             if cpu_start is None and time.time_ns() >= start_ns:
                 cpu_start = procs.cpu_seconds()
             time.sleep(0.05)
-        return start_ns, end_ns, procs.cpu_seconds() - (cpu_start or 0.0)
+        cpu_end = procs.cpu_seconds()
+        return start_ns, end_ns, {n: cpu_end[n] - (cpu_start or {}).get(n, 0.0) for n in cpu_end}
     finally:
         unclean = {n: c for n, c in procs.stop().items() if c != 0}
         if unclean:
@@ -295,7 +309,24 @@ def table(results: list[Result], args) -> str:
             lines.append(f"{'ratio':<14}{'':>9}{'':>6}{x.p50_ms / y.p50_ms:>9.2f}x{x.p99_ms / y.p99_ms:>9.2f}x"
                          f"{'':>10}{x.cpu_us / y.cpu_us:>9.2f}x  ({what})")
     lines.append("cpu us: CPU of the chain's three processes per sample (user + system)")
+    lines.append("")
+    lines.append(f"{'chain':<14}{'stage':<12}{'us/sample':>11}{'% of a core':>13}")
+    for r in results:
+        for stage, (us, share) in ([] if r.error else r.stages.items()):
+            lines.append(f"{r.name:<14}{stage:<12}{us:>11.1f}{100 * share:>12.1f}%")
+    one, many = by_name.get("pipeline"), next((r for r in results if r.name.startswith("pipeline[") and not r.error),
+                                                 None)
+    if one and many and getattr(args, "side_by_side", 0) > 1:
+        extra = (many.stages["fuse"][0] - one.stages["fuse"][0]) / (args.side_by_side - 1)
+        lines.append(f"cost per extra algorithm side by side: {extra:.1f} us/sample in fuse "
+                     f"({many.name}: {args.side_by_side} algorithms)")
     return "\n".join(lines)
+
+
+def _default_algorithm() -> str:
+    from imubus_fuse.cli import DEFAULT_ALGORITHM
+
+    return DEFAULT_ALGORITHM
 
 
 def make_parser() -> argparse.ArgumentParser:
@@ -311,6 +342,11 @@ def make_parser() -> argparse.ArgumentParser:
                    help="give up on a chain if no data arrives within this time")
     p.add_argument("--device", default="bench", help="device name of the pipeline run")
     p.add_argument("--only", choices=["pipeline", "bare"], help="run one chain only; both when not given")
+    p.add_argument("--algorithm", default=_default_algorithm(), metavar="NAME[,NAME...]",
+                   help="the fusion algorithm of the pipeline chain; several names: one pipeline chain each")
+    p.add_argument("--side-by-side", metavar="NAMES",
+                   help="also run a pipeline fusing these algorithms side by side ('all' or a comma list) and "
+                        "print the cost per extra algorithm against the first --algorithm")
     p.add_argument("--secure", action="store_true",
                    help="also run the chains over a secured router (TLS, credentials, access control)")
     return p
@@ -328,13 +364,20 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(e))
     # SIGTERM unwinds like Ctrl-C, so the children are stopped on the way out.
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
-    chains = [("pipeline", pipeline_commands), ("bare", bare_commands)]
-    results = [measure(name, build, args) for name, build in chains if args.only in (None, name)]
+    algorithms = args.algorithm.split(",")
+    chains = [("pipeline" if i == 0 else f"pipeline-{a}", pipeline_commands(a)) for i, a in enumerate(algorithms)]
+    if args.side_by_side:
+        build = pipeline_commands(args.side_by_side)
+        args.side_by_side = build.algorithms
+        chains.append((f"pipeline[{args.side_by_side}]", build))
+    chains.append(("bare", bare_commands))
+    results = [measure(name, build, args) for name, build in chains
+               if args.only is None or name.startswith(args.only)]
     if args.secure:
         with tempfile.TemporaryDirectory(prefix="imubus-bench-secure-") as tmp:
             secure.init(Path(tmp) / "dep")
-            results += [measure(f"{name}-tls", build, args, Path(tmp) / "dep") for name, build in chains
-                        if args.only in (None, name)]
+            results += [measure(f"{name}-tls", build, args, Path(tmp) / "dep") for name, build in chains[:1] + chains[-1:]
+                        if args.only is None or name.startswith(args.only)]
     print(table(results, args))
     return 1 if any(r.error for r in results) else 0
 
