@@ -21,6 +21,7 @@ if "IMUBUS_CALIBRATION_DIR" not in os.environ:
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"
+EXTERNAL_FUSE = REPO / "examples" / "external_fuse" / "external_fuse.py"  # a fusion service outside imubus
 
 
 def free_port() -> int:
@@ -78,6 +79,12 @@ def start_service(module: str, args: list[str]) -> subprocess.Popen:
     """Start `python -m module args` with its output captured."""
     return subprocess.Popen([sys.executable, "-m", module, *args], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
+
+
+def start_script(path: Path, args: list[str]) -> subprocess.Popen:
+    """Start `python path args` (a program outside the installed packages) with its output captured."""
+    return subprocess.Popen([sys.executable, str(path), *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
 
 
 def stop_service(proc: subprocess.Popen, timeout: float = 10.0) -> tuple[int, str, str]:
