@@ -7,7 +7,7 @@ from imubus_contract.service import ArgumentParser
 
 from imubus_record import service as record
 
-from . import evaluate, info, up
+from . import evaluate, info, introspect, up
 
 
 def build_parser() -> ArgumentParser:
@@ -22,6 +22,7 @@ def build_parser() -> ArgumentParser:
     _add_record(commands)
     info.add_parser(commands)
     evaluate.add_parser(commands)
+    introspect.add_parsers(commands)
     # Listed here; its command line is secure_cli's own (see main).
     commands.add_parser("secure", help="write a secured deployment: CA, certificates, credentials, Zenoh configs "
                         "per role (imubus secure init --help)", add_help=False)
