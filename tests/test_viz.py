@@ -1,6 +1,7 @@
 """viz: the mapping from imubus batches to rerun, read back from a .rrd file."""
 
 import json
+import time
 import urllib.request
 
 import numpy as np
@@ -196,3 +197,28 @@ def test_web_proxy_adds_policy_and_forwards():
         proxy.close()
         up.shutdown()
         up.server_close()
+
+
+def test_liveliness_marks_a_service_gone_whatever_its_last_status(tmp_path):
+    now = time.time_ns()  # the liveliness lines are stamped now: the reports too, to keep one order
+    running = {"service": "fuse", "state": "running", "time_ns": now, "counters": {"samples": 10}}
+
+    def fill(m):
+        m.liveliness("fuse", True)
+        m.status("fuse", running)
+        m.liveliness("fuse", False)  # killed: no final report
+        m.status("fuse", {**running, "time_ns": time.time_ns()})  # one still on its way
+        m.liveliness("fuse", True)
+        m.liveliness("calibrate", True)
+        m.status("calibrate", {"service": "calibrate", "state": "stopped", "time_ns": time.time_ns()})
+        m.liveliness("calibrate", False)  # a clean exit
+
+    path = _record(tmp_path, fill)
+    texts = [t[0] for t in rrd.column(path, "status/fuse", "TextLog:text")]
+    levels = [lv[0] for lv in rrd.column(path, "status/fuse", "TextLog:level")]
+    assert texts[0].startswith("fuse alive") and texts[1] == format_status(running)
+    assert texts[2].startswith("fuse gone: its liveliness token is withdrawn") and levels[2] == "ERROR"
+    assert texts[3].endswith("(gone: no liveliness token)") and levels[3] == "WARN"
+    assert texts[4].startswith("fuse back") and levels[4] == "INFO"
+    calibrate = [t[0] for t in rrd.column(path, "status/calibrate", "TextLog:text")]
+    assert calibrate[-1] == "calibrate stopped: its liveliness token is withdrawn"

@@ -8,10 +8,12 @@ import urllib.request
 import numpy as np
 
 from imubus_contract import codec, frames, keys
-from imubus_contract.messages import GYRO_Z_ABSENT, Kind, empty
+from imubus_contract.messages import GYRO_Z_ABSENT, RESTART, Kind, empty
 from imubus_viz import rrd
 
-from conftest import free_port, start_service, stop_service, wait_until
+import rerun as rr
+
+from conftest import EXTERNAL_FUSE, free_port, start_script, start_service, stop_service, wait_until
 
 DEV = "vizt"
 
@@ -148,3 +150,47 @@ def test_save_mode_needs_a_path():
     proc = start_service("imubus_viz", ["--mode", "save"])
     _, err = proc.communicate(timeout=10)
     assert proc.returncode == 2 and "--mode save needs --rrd" in err
+
+
+def test_a_foreign_attitude_stream_is_drawn_and_a_killed_service_marked_gone(rendezvous, tmp_path):
+    path = tmp_path / "viz.rrd"
+    common = [*rendezvous.service_args(DEV), "--status-period", "0.2"]
+    viz = start_service("imubus_viz", ["--mode", "save", "--rrd", str(path), *common])
+    # A fusion service imubus knows nothing of, under a name no option names.
+    theirs = start_script(EXTERNAL_FUSE, ["--name", "theirs", *common])
+    s = rendezvous.session
+    sub, status = _latest_status(s)
+    alive = set()  # a service's token says its subscriptions are in place
+    sub_alive = s.liveliness().declare_subscriber(keys.alive(DEV, "*"), lambda x: alive.add(keys.parse(x.key_expr)[2]),
+                                                 history=True)
+    try:
+        cal = s.declare_publisher(keys.calibrated(DEV))
+        wait_until(lambda: {"viz", "theirs"} <= alive or viz.poll() is not None or theirs.poll() is not None,
+                   timeout=30, what="viz and the foreign service up")
+        assert viz.poll() is None and theirs.poll() is None
+        batch = _batches(40)[Kind.CALIBRATED]
+        batch["flags"][0] |= RESTART
+        cal.put(codec.encode(Kind.CALIBRATED, batch))
+        wait_until(lambda: (status() or {}).get("counters", {}).get("attitude_samples") == 40, timeout=15,
+                   what="viz drawing the foreign attitude")
+        theirs.kill()  # no clean exit, no final report: only its token's disappearance tells
+        killed_ns = time.time_ns()
+        theirs.communicate(timeout=10)
+        time.sleep(1.0)
+    finally:
+        sub.undeclare()
+        sub_alive.undeclare()
+        if theirs.poll() is None:
+            stop_service(theirs)
+        rc, _, err = stop_service(viz, timeout=10)
+    assert rc == 0, err[-3000:]
+    summary = rrd.summary(path)
+    assert summary["attitude/theirs/pose"] == 40 and summary["attitude/theirs/angles/roll"] == 40
+    texts = [t[0] for t in rrd.column(path, "status/theirs", "TextLog:text")]
+    gone = [i for i, t in enumerate(texts) if t.startswith("theirs gone: its liveliness token is withdrawn")]
+    assert gone, texts
+    stamps = [t.value for chunk in rr.chunk.RrdReader(str(path)).stream()
+              if chunk.entity_path == "/status/theirs" and not chunk.is_static
+              for t in chunk.to_record_batch().column("host_time")]
+    lag_s = (stamps[gone[0]] - killed_ns) / 1e9
+    assert lag_s < 0.5, f"marked gone {lag_s:.2f} s after the kill"

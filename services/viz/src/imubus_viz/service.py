@@ -17,6 +17,7 @@ import urllib.parse
 from dataclasses import dataclass, field
 
 import numpy as np
+import zenoh
 
 from imubus_contract import codec, keys, messages
 from imubus_contract.service import Service, make_parser, port_number
@@ -155,6 +156,20 @@ class Dispatcher:
         self.svc, self.rec, self._layout = svc, rec, layout
         self.mapper = RerunMapper(rec)
         self._pending: dict[tuple[str, str | None], list[np.ndarray]] = {}
+        # Liveliness changes from Zenoh's threads, drawn by flush(): kept apart from the bounded queue so
+        # that a service's coming or going is never dropped with the samples of a full queue.
+        self._presence: list[tuple[str, bool]] = []
+        self._presence_lock = threading.Lock()
+
+    def presence(self, key: str, alive: bool) -> None:
+        """A liveliness token imu/<device>/alive/<service> was declared (alive) or withdrawn; from any thread."""
+        try:
+            device, _, service = keys.parse(key)
+        except ValueError:
+            return
+        if device == self.svc.device and service:
+            with self._presence_lock:
+                self._presence.append((service, alive))
 
     def handle(self, key: str, payload: bytes) -> None:
         """One Zenoh sample: dispatch it, counting and logging anything unusable."""
@@ -198,7 +213,14 @@ class Dispatcher:
         self._pending.setdefault((kind, name), []).append(batch)
 
     def flush(self) -> None:
-        """Send the gathered batches of every stream to rerun, one call per stream."""
+        """Draw the services that came or went, then send the gathered batches of every stream, one call per stream."""
+        with self._presence_lock:
+            presence, self._presence = self._presence, []
+        for service, alive in presence:
+            try:
+                self.mapper.liveliness(service, alive)
+            except Exception as e:  # drawing the health view must not end the drawing
+                self.svc.drop("render", f"liveliness of {service}: {type(e).__name__}: {e}")
         pending, self._pending = self._pending, {}
         for (kind, name), batches in pending.items():
             try:
@@ -276,8 +298,6 @@ def main(argv=None) -> int:
             return 1
         svc.detail = {"mode": args.mode, "rrd": args.rrd, "url": out.url}
         q: queue.Queue = queue.Queue(maxsize=args.queue_size)
-        worker = threading.Thread(target=_work, args=(q, Dispatcher(svc, out.rec), svc), name="viz-worker")
-        worker.start()
 
         def on_sample(sample) -> None:
             try:
@@ -287,11 +307,18 @@ def main(argv=None) -> int:
             except queue.Full:
                 svc.drop("queue_full", f"drawing falls behind; queue of {args.queue_size} batches is full")
 
-        sub = svc.session.declare_subscriber(keys.ALL, on_sample)
+        dispatcher = Dispatcher(svc, out.rec)
+        worker = threading.Thread(target=_work, args=(q, dispatcher, svc), name="viz-worker")
+        worker.start()
+        subs = [svc.session.declare_subscriber(keys.ALL, on_sample),
+                svc.session.liveliness().declare_subscriber(
+                    keys.alive(svc.device, keys.ANY), history=True,
+                    handler=lambda s: dispatcher.presence(str(s.key_expr), s.kind == zenoh.SampleKind.PUT))]
         try:
             svc.wait()
         finally:
-            sub.undeclare()
+            for sub in subs:
+                sub.undeclare()
             q.put(None)
             worker.join(timeout=10)
             out.close(svc.log)

@@ -10,11 +10,13 @@ Entities:
     attitude/<algorithm>/pose/up          Arrows3D, the estimated up direction in the sensor frame
     attitude/<algorithm>/angles/{roll,pitch,axz,ayz}   degrees
     truth/pose, truth/pose/box, truth/pose/up, truth/angles/{roll,pitch}   likewise
-    status/<service>                      TextLog, one line per report
+    status/<service>                      TextLog, one line per report, and one when its liveliness token
+                                          comes or goes (gone: it is no longer there, whatever it last reported)
     status/<service>/latency_ms/{p50,p99} end-to-end latency, ms
 """
 
 import math
+import time
 
 import numpy as np
 import rerun as rr
@@ -50,6 +52,8 @@ class RerunMapper:
         self.algorithms: set[str] = set()
         self.has_truth = False
         self._last_sensor_ns: int | None = None
+        self.alive: dict[str, bool] = {}  # service -> its liveliness token is declared
+        self._last_state: dict[str, str] = {}  # service -> the state its latest report said
 
     # -- helpers --------------------------------------------------------------------------------
     def _indexes(self, batch: np.ndarray) -> list[rr.TimeColumn]:
@@ -127,9 +131,7 @@ class RerunMapper:
         self._scalars(f"{TRUTH}/angles/pitch", index, np.degrees(pitch))
         return len(batch), skipped
 
-    def status(self, service: str, report: dict) -> None:
-        """One JSON status report: a text line with counters and rates, plus latency series when present."""
-        t_ns = report.get("time_ns")
+    def _status_index(self, t_ns) -> list:
         index = [rr.TimeColumn("host_time", timestamp=np.array([int(t_ns)]).astype("datetime64[ns]"))] \
             if isinstance(t_ns, int) else []
         if self._last_sensor_ns is not None:
@@ -137,12 +139,39 @@ class RerunMapper:
             index.append(rr.TimeColumn("sensor_time", duration=np.array([self._last_sensor_ns]).astype("timedelta64[ns]")))
         if not index:
             index = [rr.TimeColumn("host_time", timestamp=np.array([0]).astype("datetime64[ns]"))]
+        return index
+
+    def liveliness(self, service: str, alive: bool) -> None:
+        """A service's liveliness token was declared (alive) or withdrawn: one line in its status log."""
+        was = self.alive.get(service)
+        self.alive[service] = alive
+        if alive:
+            text, level = (f"{service} back: its liveliness token is declared again", "INFO") if was is False \
+                else (f"{service} alive: its liveliness token is declared", "DEBUG")
+        elif self._last_state.get(service) == "stopped":
+            text, level = f"{service} stopped: its liveliness token is withdrawn", "WARN"
+        else:
+            text, level = (f"{service} gone: its liveliness token is withdrawn (it crashed, was killed or lost its "
+                           f"link); its last status no longer holds", "ERROR")
+        self.rec.send_columns(f"{STATUS}/{service}", indexes=self._status_index(time.time_ns()),
+                              columns=rr.TextLog.columns(text=[text], level=[level]))
+
+    def status(self, service: str, report: dict) -> None:
+        """One JSON status report: a text line with counters and rates, plus latency series when present.
+
+        A report from a service whose token is withdrawn (one still on its way) is marked so, as a warning.
+        """
+        index = self._status_index(report.get("time_ns"))
         state = str(report.get("state", "?"))
+        self._last_state[service] = state
         level = {"running": "INFO", "starting": "DEBUG", "stopped": "WARN"}.get(state, "WARN")
         if any(k.startswith("dropped_") and v for k, v in (report.get("counters") or {}).items()):
             level = "WARN" if level == "INFO" else level
+        text = format_status(report)
+        if self.alive.get(service) is False and state != "stopped":
+            text, level = text + " (gone: no liveliness token)", "WARN"
         self.rec.send_columns(f"{STATUS}/{service}", indexes=index,
-                              columns=rr.TextLog.columns(text=[format_status(report)], level=[level]))
+                              columns=rr.TextLog.columns(text=[text], level=[level]))
         latency = report.get("latency_ms")
         if isinstance(latency, dict):
             for q in ("p50", "p99"):
