@@ -24,7 +24,9 @@ PARSERS = {"imubus-acquire": acquire_cli.build_parser, "imubus-calibrate": calib
            "imubus up": lambda: build_parser()._subparsers._group_actions[0].choices["up"],
            "imubus record": lambda: build_parser()._subparsers._group_actions[0].choices["record"],
            "imubus info": lambda: build_parser()._subparsers._group_actions[0].choices["info"],
-           "imubus eval": lambda: build_parser()._subparsers._group_actions[0].choices["eval"]}
+           "imubus eval": lambda: build_parser()._subparsers._group_actions[0].choices["eval"],
+           **{f"imubus {c}": (lambda c=c: build_parser()._subparsers._group_actions[0].choices[c])
+              for c in ("ls", "echo", "hz", "latency", "check")}}
 
 
 @pytest.mark.parametrize("name", list(PARSERS))
@@ -39,7 +41,7 @@ def test_help_names_each_default_once(name):
 def test_imubus_help_names_every_command():
     text = build_parser().format_help()
     for command in ("imubus-acquire", "imubus-calibrate", "imubus-fuse", "imubus-viz", "imubus-record", "imubus-vdev",
-                    "up", "record", "info", "eval"):
+                    "up", "record", "info", "eval", "ls", "echo", "hz", "latency", "check"):
         assert command in text
 
 

@@ -143,8 +143,8 @@ def _listen(args, handle, tick=None, period: float | None = None) -> Listener:
         listener.close()
         sess.close()
     if listener.dropped:
-        print(f"imubus: {listener.dropped} payloads arrived faster than they could be handled and were skipped",
-              file=sys.stderr)
+        print(f"imubus {args.command}: {listener.dropped} payloads arrived faster than they could be handled and "
+              "were skipped", file=sys.stderr)
     return listener
 
 
