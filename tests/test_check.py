@@ -137,4 +137,4 @@ def test_lines_name_the_count_and_the_first_offending_seq():
     c.feed(ATT, codec.encode(Kind.ATTITUDE, b))
     assert c.lines() == [
         "imu/d/attitude/mine: seq_repeated: 2 samples, first at seq 103: the same seq as the sample before",
-        "imu/d/attitude/mine: 10 samples in 1 payloads (2 missing in seq): 1 kinds of violation"]
+        "imu/d/attitude/mine: 10 samples in 1 payload (2 missing in seq): 1 kind of violation"]

@@ -157,14 +157,13 @@ class Checker:
                     continue
                 where = f"first at seq {f.first_seq}" if f.first_seq is not None else f"first in payload {f.first_payload}"
                 unit = "payload" if f.first_seq is None else "sample"
-                out.append(f"{key}: {name}: {f.count} {unit}{'s' if f.count != 1 else ''}, {where}: "
-                           f"{VIOLATIONS[name]}")
+                out.append(f"{key}: {name}: {_plural(f.count, unit)}, {where}: {VIOLATIONS[name]}")
         for key in sorted(self.streams):
             s = self.streams[key]
             notes = [f"{s.missing} missing in seq"] if s.missing else []
-            notes += [f"{s.restarts} restarts"] if s.restarts else []
-            verdict = f"{len(s.found)} kinds of violation" if s.found else "OK"
-            out.append(f"{key}: {s.samples} samples in {s.payloads} payloads"
+            notes += [_plural(s.restarts, "restart")] if s.restarts else []
+            verdict = f"{len(s.found)} kind{'' if len(s.found) == 1 else 's'} of violation" if s.found else "OK"
+            out.append(f"{key}: {_plural(s.samples, 'sample')} in {_plural(s.payloads, 'payload')}"
                        f"{' (' + ', '.join(notes) + ')' if notes else ''}: {verdict}")
         return out
 
@@ -173,13 +172,16 @@ def _kind_of(batch: np.ndarray) -> Kind:
     return next(k for k, dtype in messages.DTYPES.items() if dtype == batch.dtype)
 
 
-def _previous(batch: np.ndarray, last: tuple[int, int, int] | None, field_index: int, name: str) -> np.ndarray:
-    """Each sample's predecessor value of a header field (the last batch's for the first sample)."""
-    values = batch[name].astype(np.int64 if name != "seq" else np.uint64)
+def _previous(values: np.ndarray, last) -> np.ndarray:
+    """Each sample's predecessor value (for the first, the last batch's, else itself)."""
     prev = np.empty_like(values)
     prev[1:] = values[:-1]
-    prev[0] = values[0] if last is None else last[field_index]
+    prev[0] = values[0] if last is None else last
     return prev
+
+
+def _plural(n: int, word: str) -> str:
+    return f"{n} {word}{'' if n == 1 else 's'}"
 
 
 def _order(stream: Stream, batch: np.ndarray):
@@ -189,8 +191,9 @@ def _order(stream: Stream, batch: np.ndarray):
     if stream.last is None:
         first[0] = True  # the first sample seen has nothing to follow
     judged = ~restart & ~first
+    last = stream.last or (None, None, None)
     seq = batch["seq"].astype(np.uint64)
-    prev_seq = _previous(batch, stream.last, 0, "seq")
+    prev_seq = _previous(seq, last[0])
     forward = seq > prev_seq
     step = np.where(forward, seq - prev_seq, 0).astype(np.uint64)
     stream.missing += int((step[judged & (step > 1)] - 1).sum())
@@ -198,8 +201,8 @@ def _order(stream: Stream, batch: np.ndarray):
     t_sensor, t_host = batch["t_sensor_ns"].astype(np.int64), batch["t_host_ns"].astype(np.int64)
     yield "seq_repeated", judged & (seq == prev_seq)
     yield "seq_backwards", judged & (seq < prev_seq)
-    yield "t_sensor_not_increasing", judged & (t_sensor <= _previous(batch, stream.last, 1, "t_sensor_ns"))
-    yield "t_host_backwards", judged & (t_host < _previous(batch, stream.last, 2, "t_host_ns"))
+    yield "t_sensor_not_increasing", judged & (t_sensor <= _previous(t_sensor, last[1]))
+    yield "t_host_backwards", judged & (t_host < _previous(t_host, last[2]))
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
