@@ -118,6 +118,27 @@ def _attitude_rate(sess, seconds: float = 2.0) -> float:
     return c.count(key) / seconds
 
 
+def test_a_monitor_looks_at_the_secured_bus_with_the_introspection_commands(deployment, secure_up):
+    _, endpoint = secure_up
+    monitor = ["--zenoh-config", str(deployment / "monitor.json5"), "--zenoh-connect", endpoint]
+
+    def imubus(*argv):
+        return subprocess.run([sys.executable, "-m", "imubus", *argv, *monitor], capture_output=True, text=True,
+                              timeout=60)
+
+    def states():
+        ls = imubus("ls", "--device", DEVICE)
+        assert ls.returncode == 0, ls.stderr
+        return {line.split()[1]: line.split()[2] for line in ls.stdout.splitlines()[1:]}
+    # The first test of the deployment: its pipeline may still be starting.
+    wait_until(lambda: states() == {"acquire": "running", "calibrate": "running", "fuse": "running"}, 60,
+               interval=0.5, what="ls listing the pipeline running")
+    check = imubus("check", f"imu/{DEVICE}/**", "--seconds", "2")
+    assert check.returncode == 0 and len(check.stdout.splitlines()) == 4, check.stdout + check.stderr
+    echo = imubus("echo", keys.attitude(DEVICE, "*"), "--count", "5", "--json")
+    assert echo.returncode == 0 and len(echo.stdout.splitlines()) == 5, echo.stderr
+
+
 def test_roles_are_enforced_by_the_router(deployment, secure_up):
     proc, endpoint = secure_up
     port = endpoint.rsplit(":", 1)[1]
@@ -179,23 +200,6 @@ def test_a_flood_and_a_forged_status_do_not_stop_the_pipeline(deployment, secure
     assert proc.returncode == 0, err[-3000:]
     assert "disconnected" not in out  # the forged link state was not printed
     assert "ignored 1 status reports that none of its services signed" in err
-
-
-def test_a_monitor_looks_at_the_secured_bus_with_the_introspection_commands(deployment, secure_up):
-    _, endpoint = secure_up
-    monitor = ["--zenoh-config", str(deployment / "monitor.json5"), "--zenoh-connect", endpoint]
-
-    def imubus(*argv):
-        return subprocess.run([sys.executable, "-m", "imubus", *argv, *monitor], capture_output=True, text=True,
-                              timeout=60)
-    ls = imubus("ls", "--device", DEVICE)
-    assert ls.returncode == 0, ls.stderr
-    states = {line.split()[1]: line.split()[2] for line in ls.stdout.splitlines()[1:]}
-    assert states == {"acquire": "running", "calibrate": "running", "fuse": "running"}, ls.stdout + ls.stderr
-    check = imubus("check", f"imu/{DEVICE}/**", "--seconds", "2")
-    assert check.returncode == 0 and len(check.stdout.splitlines()) == 4, check.stdout + check.stderr
-    echo = imubus("echo", keys.attitude(DEVICE, "*"), "--count", "5", "--json")
-    assert echo.returncode == 0 and len(echo.stdout.splitlines()) == 5, echo.stderr
 
 
 def test_on_the_open_bus_a_flood_and_a_forged_status_are_dropped_too(rendezvous):
