@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 PACKAGES := libs/contract services/acquire services/calibrate services/fuse services/viz services/record cli
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench clean
+.PHONY: demo test bench clean rust-example
 
 $(STAMP): constraints.txt $(addsuffix /pyproject.toml,$(PACKAGES))
 	$(PYTHON) -m venv $(VENV)
@@ -23,6 +23,12 @@ bench: $(STAMP)
 	$(BIN)/python bench/latency.py --rate 200
 	$(BIN)/python bench/latency.py --rate 1000 --batch 10
 	$(BIN)/python bench/record.py
+
+# The Rust fusion example (examples/external_fuse/rust), built outside the tree where its test finds it;
+# needs cargo and crates.io, about 15 minutes the first time on two cores.
+rust-example:
+	CARGO_TARGET_DIR=$${IMUBUS_RUST_TARGET_DIR:-$$HOME/.cache/imubus/external-fuse-rust} \
+		cargo build --release --locked --manifest-path examples/external_fuse/rust/Cargo.toml
 
 clean:
 	rm -rf $(VENV) imubus-demo.rrd

@@ -116,6 +116,11 @@ def _rust_binary() -> Path:
         pytest.skip("cargo is not installed: the Rust example is not built (https://rustup.rs, then run the tests again)")
     if RUST_BUILD_S <= 0:
         pytest.skip("IMUBUS_RUST_BUILD_TIMEOUT=0: the Rust example is not built")
+    binary = RUST_TARGET / "release" / "imubus-external-fuse"
+    if not binary.exists() and os.environ.get("IMUBUS_BUILD_RUST") != "1":
+        # A first build takes about a quarter of an hour on two cores: too long for the suite to do unasked.
+        pytest.skip(f"the Rust example is not built in {RUST_TARGET}: `make rust-example` builds it (about 15 "
+                    "minutes the first time), or IMUBUS_BUILD_RUST=1 lets this test build it")
     env = {**os.environ, "CARGO_TARGET_DIR": str(RUST_TARGET)}
     started = time.monotonic()
     try:
@@ -128,7 +133,7 @@ def _rust_binary() -> Path:
         last = (build.stderr.strip().splitlines() or ["no output"])[-1]
         pytest.skip(f"the Rust example did not build (crates.io unreachable, or an old toolchain?): {last}")
     print(f"Rust example built in {time.monotonic() - started:.1f} s")
-    return RUST_TARGET / "release" / "imubus-external-fuse"
+    return binary
 
 
 @pytest.mark.timeout(RUST_BUILD_S + 180)
