@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 from imubus_contract import csvio
+from imubus_contract.units import STANDARD_GRAVITY as G0
 
-G0 = 9.80665  # m/s² per g
 IMU_COLUMNS = ["t", "ax", "ay", "az", "gx", "gy", "gz"]  # s, m/s², rad/s
 TRUTH_COLUMNS = ["qw", "qx", "qy", "qz"]  # sensor-to-earth, earth z up
 RAW_MARKER = "AdcRx"  # a column of ADC counts: the file is a raw recording, not a calibrated one

@@ -63,8 +63,8 @@ axis-map, period 25 s: the seed's axis-mapping moves, each swing ±40° (peak ra
 from dataclasses import dataclass
 
 import numpy as np
+from imubus_contract.units import STANDARD_GRAVITY as G0
 
-G0 = 9.80665  # standard gravity, m/s²
 PERIOD_S = 60.0
 SCRIPTS = ("default", "six-faces", "axis-map")
 

@@ -22,11 +22,10 @@ from collections import deque
 from dataclasses import dataclass, fields
 
 import numpy as np
+from imubus_contract.units import DEG, STANDARD_GRAVITY
 
 from .stillness import RestWatch, StillLimits, Window
 
-DEG = math.pi / 180.0  # rad per degree
-STANDARD_GRAVITY = 9.80665  # m/s² per g
 STATES = ("moving", "settling", "tracking", "clamped")
 
 

@@ -4,16 +4,12 @@ Analog boards use the seed's formulas 2 and 3: R = (adc * Vref / (2^bits - 1) - 
 digital boards R = (counts - zero) / counts_per_unit.
 """
 
-import math
-
 import numpy as np
 from imubus_contract import messages
+from imubus_contract.units import DEG, STANDARD_GRAVITY
 
 from .calibration import Calibration
 from .profiles import AXES, Profile
-
-STANDARD_GRAVITY = 9.80665  # m/s² per g
-DEG = math.pi / 180.0  # rad per degree
 
 
 class Conversion:

@@ -8,12 +8,13 @@ import math
 import re
 from collections import Counter
 
+from imubus_contract.units import STANDARD_GRAVITY
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from .base import Decoder, Encoder, Frame
 
 IMU_MESSAGES = ("HIGHRES_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3", "RAW_IMU")
-ACC_PER_MG = 9.80665 * 10  # counts (1e-4 m/s²) per milli-g
+ACC_PER_MG = STANDARD_GRAVITY * 10  # counts (1e-4 m/s²) per milli-g
 GYRO_PER_MRAD = 1000  # counts (µrad/s) per mrad/s
 ACC_PER_MS2 = 1e4
 GYRO_PER_RADS = 1e6
