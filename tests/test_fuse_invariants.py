@@ -9,6 +9,7 @@ from imubus_contract import frames
 from imubus_contract.messages import ACC_IGNORED, ACC_SATURATED, GAP, INPUT_REJECTED
 from imubus_fuse import attitude, filters
 from imubus_fuse.filters.base import REASONS
+from imubus_fuse.filters.library import LibraryFilter
 
 ALGORITHMS = filters.names()
 G = 9.81
@@ -198,20 +199,12 @@ def test_reset_and_determinism(name):
         assert np.array_equal(first.flags, other.flags)
 
 
-class _Broken(filters.Filter):
-    """A filter whose step goes wrong on demand, to exercise the base class's safety net."""
+class _Broken(LibraryFilter):
+    """A filter whose step goes wrong on demand, to exercise the driver's safety net."""
 
     name = "broken"
 
-    def reset(self):
-        super().reset()
-        self._up = (0.0, 0.0, 1.0)
-
-    @property
-    def up(self):
-        return self._up
-
-    def _initialise(self, gyro, acc):
+    def _initialise(self, acc):
         self._up = tuple(np.array(acc) / np.linalg.norm(acc))
 
     def _step(self, gyro, acc, dt):

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from imubus_contract import csvio, frames
+from imubus_contract.messages import HAS_BIAS
 from imubus_fuse import attitude, filters
 
 G = 9.81
@@ -52,7 +53,7 @@ def test_a_turn_about_x_moves_up_the_right_way(name):
 def test_a_constant_gyro_bias_is_estimated_at_rest(name):
     bias = np.array([0.01, -0.008, 0.005])  # rad/s, about 0.5 deg/s
     res = attitude.run(filters.create(name), *_static([0, 0, 1.0], n=6000, bias=bias))
-    assert res.flags[-1] & filters.base.HAS_BIAS
+    assert res.flags[-1] & HAS_BIAS
     np.testing.assert_allclose(res.bias[-1], bias, atol=0.002)
 
 

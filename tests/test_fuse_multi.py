@@ -2,6 +2,7 @@
 raises or is slow holds up none of the others."""
 
 import json
+import math
 import subprocess
 import sys
 import threading
@@ -16,7 +17,7 @@ from conftest import free_port, peer_config, stop_service, wait_until
 from imubus_contract import codec, keys, messages
 from imubus_contract.messages import GAP, Kind
 from imubus_fuse import filters
-from imubus_fuse.filters.base import UP, Filter, normalize
+from imubus_fuse.filters.library import LibraryFilter
 from imubus_fuse.service import BatchQueue
 
 DEVICE = "multitest"
@@ -24,42 +25,35 @@ G = 9.81
 SLEEP_S = 0.01  # per sample of the slow test filter
 
 
-class Failing(Filter):
+def _direction(acc):
+    n = math.hypot(*acc)
+    return (acc[0] / n, acc[1] / n, acc[2] / n)
+
+
+class Failing(LibraryFilter):
     """Initialises, then raises on every step: a crashing algorithm."""
 
     name = "test_failing"
 
-    @property
-    def up(self):
-        return UP
-
-    def _initialise(self, gyro, acc):
+    def _initialise(self, acc):
         pass
 
     def _step(self, gyro, acc, dt):
         raise RuntimeError("deliberate failure")
 
 
-class Sleeping(Filter):
+class Sleeping(LibraryFilter):
     """Follows the accelerometer, SLEEP_S per sample: an algorithm far slower than its input."""
 
     name = "test_sleeping"
 
-    def reset(self):
-        super().reset()
-        self._up = UP
-
-    @property
-    def up(self):
-        return self._up
-
-    def _initialise(self, gyro, acc):
-        self._up = normalize(acc)
+    def _initialise(self, acc):
+        self._up = _direction(acc)
 
     def _step(self, gyro, acc, dt):
         time.sleep(SLEEP_S)
         if acc is not None:
-            self._up = normalize(acc)
+            self._up = _direction(acc)
         return 0
 
 

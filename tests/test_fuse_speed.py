@@ -6,11 +6,10 @@ import time
 import numpy as np
 import pytest
 
-from imubus_contract import frames
 from imubus_contract.messages import ACC_SATURATED, GYRO_SATURATED, HAS_BIAS, INPUT_REJECTED
 from imubus_fuse import attitude, filters
 
-BATCHED = [name for name in filters.names() if hasattr(filters.get(name), "run_batch")]
+LIVE = [name for name in filters.names() if not filters.get(name).offline_only]
 NAN, INF = math.nan, math.inf
 
 
@@ -27,7 +26,7 @@ def _per_sample(f, t, gyro, acc, in_flags):
         if not fl & INPUT_REJECTED:
             t_last = t[i]
         flags[i], up[i] = fl, f.up
-        q[i] = f.quaternion if f.native_quaternion else frames.quat_from_up(np.array(f.up))
+        q[i] = f.quaternion
         if fl & HAS_BIAS:
             bias[i] = f.bias
     return up, q, bias, flags
@@ -51,7 +50,7 @@ def _hostile(seed, n=3000):
     return t, gyro, acc, in_flags
 
 
-@pytest.mark.parametrize("name", BATCHED)
+@pytest.mark.parametrize("name", LIVE)
 @pytest.mark.parametrize("seed", [0, 1])
 def test_run_batch_equals_update_sample_by_sample(name, seed):
     t, gyro, acc, in_flags = _hostile(seed)
@@ -84,5 +83,5 @@ def test_print_offline_speed(name):
     start = time.perf_counter()
     res = attitude.run(f, t, gyro, acc)
     rate = n / (time.perf_counter() - start)
-    print(f"\n{name}: {rate:,.0f} samples/s ({'run_batch' if name in BATCHED else 'update loop'})")
+    print(f"\n{name}: {rate:,.0f} samples/s")
     assert np.all(np.isfinite(res.up)) and np.allclose(np.linalg.norm(res.up, axis=1), 1, atol=1e-9)

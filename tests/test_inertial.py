@@ -45,7 +45,7 @@ def test_the_bias_is_learnt_while_turning():
     t, gyro, acc, up = _turning(bias=bias)
     res = attitude.run(filters.create("inertial"), t, gyro, acc)
     np.testing.assert_allclose(res.bias[-1], bias, atol=1e-3)
-    without = attitude.run(filters.create("inertial", ["bias_sigma_motion=1000"]), t, gyro, acc)
+    without = attitude.run(filters.create("inertial", ["bias_sigma_motion_dps=1000"]), t, gyro, acc)
     assert _err_deg(res, up)[6000:].mean() < 0.3 < _err_deg(without, up)[6000:].mean()
 
 

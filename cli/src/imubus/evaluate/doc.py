@@ -7,6 +7,7 @@ import re
 from pathlib import Path
 
 from imubus_fuse import filters
+from imubus_fuse.filters.base import range_text
 
 REGENERATE = "imubus eval --algorithm all ../shared/data/broad/*.csv --out docs/eval --doc docs/fusion.md"
 _NOTES = re.compile(r"<!-- notes:(?P<key>[A-Za-z0-9_.-]+) -->\n(?P<body>.*?)<!-- /notes:(?P=key) -->", re.S)
@@ -56,13 +57,12 @@ def _docstrings(cls) -> str:
 
 def _parameters(cls) -> str:
     defaults = cls.Params()
-    lines = ["| parameter | default | range | meaning |", "|---|---|---|---|"]
+    lines = ["| parameter | default | unit | range | meaning |", "|---|---|---|---|---|"]
     for f in dataclasses.fields(cls.Params):
-        m = f.metadata
-        limits = " and ".join(f"{op} {m[key]}" for key, op in (("ge", "≥"), ("gt", ">"), ("le", "≤"), ("lt", "<"))
-                              if m.get(key) is not None)
-        meaning = m.get("help", "").replace("|", "\\|")  # a bar inside a cell would end it
-        lines.append(f"| `{f.name}` | {getattr(defaults, f.name)} | {limits or 'any'} | {meaning} |")
+        limits = range_text(f, (("≥", "ge"), (">", "gt"), ("≤", "le"), ("<", "lt")))
+        meaning = f.metadata.get("help", "").replace("|", "\\|")  # a bar inside a cell would end it
+        lines.append(f"| `{f.name}` | {getattr(defaults, f.name)} | {f.metadata.get('unit', '')} | {limits or 'any'} "
+                     f"| {meaning} |")
     return "\n".join(lines)
 
 

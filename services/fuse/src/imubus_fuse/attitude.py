@@ -87,37 +87,10 @@ class Runner:
         gyro_ok = (in_flags & GYRO_SATURATED) == 0
         if self._t_last is None and n and in_flags[0] & GYRO_Z_ABSENT:
             self._without_z_gyro()
-        f = self.filter
-        if hasattr(f, "run_batch"):
-            return self._run_batch(t, scale, gyro, acc, acc_ok, gyro_ok)
-        update = f.update
-        ups, qs, biases = [], [], []
-        flags = np.zeros(n, dtype=np.uint32)
-        t_last = self._t_last
-        # Python scalars: per-sample numpy indexing would cost more than the filter itself.
-        for i, (ti, g, a, a_ok, g_ok) in enumerate(zip(t.tolist(), np.asarray(gyro, dtype=float).tolist(),
-                                                       np.asarray(acc, dtype=float).tolist(), acc_ok.tolist(),
-                                                       gyro_ok.tolist())):
-            dt = 0.0 if t_last is None else (ti - t_last) * scale
-            fl = update(g, a, dt, a_ok, g_ok)
-            if not fl & INPUT_REJECTED:
-                t_last = ti
-            flags[i] = fl
-            ups.append(f.up)
-            if f.native_quaternion:
-                qs.append(f.quaternion)
-            if fl & HAS_BIAS:
-                biases.append((i, f.bias))
-        self._t_last = t_last
-        up = np.array(ups, dtype=float).reshape(n, 3)
-        q = np.array(qs, dtype=float).reshape(n, 4) if f.native_quaternion else frames.quat_from_up(up).reshape(n, 4)
-        bias = np.zeros((n, 3))
-        for i, b in biases:
-            bias[i] = b
-        return Result(up=up, q=q, bias=bias, flags=flags)
+        return self._run_batch(t, scale, gyro, acc, acc_ok, gyro_ok)
 
     def _run_batch(self, t, scale, gyro, acc, acc_ok, gyro_ok) -> Result:
-        """The filter's own batch path, equal to update() per sample; it gets dt since the previous sample."""
+        """The filter's run_batch (update() per sample, at compiled speed); it gets dt since the previous sample."""
         n = len(t)
         prev = np.empty_like(t)
         prev[1:] = t[:-1]
@@ -125,15 +98,15 @@ class Runner:
             prev[0] = t[0] if self._t_last is None else self._t_last
         out = self.filter.run_batch(np.asarray(gyro, dtype=float).reshape(n, 3), np.asarray(acc, dtype=float).reshape(n, 3),
                                     (t - prev) * scale, acc_ok, gyro_ok)
-        flags = np.asarray(out["flags"], dtype=np.uint32)
+        flags = np.asarray(out.flags, dtype=np.uint32)
         accepted = np.flatnonzero((flags & INPUT_REJECTED) == 0)
         if len(accepted):
             self._t_last = t[accepted[-1]].item()
         bias = np.zeros((n, 3))
-        if out["bias"] is not None:
+        if out.bias is not None:
             has = (flags & HAS_BIAS) != 0
-            bias[has] = out["bias"][has]
-        return Result(up=out["up"], q=out["q"], bias=bias, flags=flags)
+            bias[has] = out.bias[has]
+        return Result(up=np.ascontiguousarray(out.up), q=np.ascontiguousarray(out.q), bias=bias, flags=flags)
 
 
 def run(filter: Filter, t, gyro, acc, in_flags=None) -> Result:

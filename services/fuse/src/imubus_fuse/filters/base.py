@@ -1,4 +1,4 @@
-"""The interface every fusion filter follows: parameters, the input guard, outputs, the registry."""
+"""The interface every fusion filter follows: parameters with units and ranges, the outputs, the registry."""
 
 import dataclasses
 import math
@@ -6,34 +6,35 @@ from dataclasses import dataclass, field
 from typing import ClassVar
 
 import numpy as np
-from imubus_contract import frames, keys
-from imubus_contract.messages import ACC_IGNORED, GAP, GYRO_SKIPPED, HAS_BIAS, INPUT_REJECTED
-
-MAX_ACC = 1000.0  # m/s²; a larger reading is a broken sample, not a motion (about 100 g)
-MAX_GYRO = 100.0  # rad/s; about 5700 deg/s, far beyond any gyro's range
+from imubus_contract import keys, units
 
 # Why an input was rejected (or, for time_jump, why the filter re-initialised); counted per filter.
 REASONS = ("gyro_nonfinite", "acc_nonfinite", "acc_zero", "acc_absurd", "gyro_absurd",
            "time_not_increasing", "time_jump", "numeric")
 
 UP = (0.0, 0.0, 1.0)  # the output before the first usable accelerometer sample
-NO_RATE = (0.0, 0.0, 0.0)  # rad/s; stands in for an untrusted gyro where a rate must be given
+IDENTITY = (1.0, 0.0, 0.0, 0.0)
 
 
 class ParamError(ValueError):
     """A parameter name or value that the algorithm does not accept."""
 
 
-def param(default, *, ge=None, gt=None, le=None, lt=None, help=""):
-    """A parameter field: its default (which fixes its type), its valid range and a help text."""
-    return field(default=default, metadata={"ge": ge, "gt": gt, "le": le, "lt": lt, "help": help})
+def param(default, *, unit="", ge=None, gt=None, le=None, lt=None, help=""):
+    """A parameter field: its default (which fixes its type), unit, valid range and a help text.
+
+    unit is one of imubus_contract.units.SI or NON_SI; a name in a unit that is not SI ends with that
+    unit's suffix (bias_max_dps), and compiled filters receive the value converted to SI.
+    """
+    return field(default=default, metadata={"unit": unit, "ge": ge, "gt": gt, "le": le, "lt": lt, "help": help})
 
 
 @dataclass(frozen=True)
 class Params:
     """Parameters every filter has; each algorithm's Params dataclass extends this one."""
 
-    max_dt: float = param(1.0, gt=0.0, help="s; a longer gap between samples re-initialises from the accelerometer")
+    max_dt: float = param(1.0, unit="s", gt=0.0,
+                          help="a longer gap between samples re-initialises from the accelerometer")
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
@@ -58,12 +59,20 @@ class Params:
 
     @classmethod
     def describe(cls) -> str:
-        """One line per parameter: name=default (range) help."""
+        """One line per parameter: name=default unit (range): help."""
         lines = []
         for f in dataclasses.fields(cls):
-            limits = _range_text(f)
-            lines.append(f"{f.name}={f.default}" + (f" ({limits})" if limits else "") + f": {f.metadata.get('help', '')}")
+            limits = range_text(f)
+            unit = f" {f.metadata['unit']}" if f.metadata.get("unit") else ""
+            lines.append(f"{f.name}={f.default}{unit}" + (f" ({limits})" if limits else "")
+                         + f": {f.metadata.get('help', '')}")
         return "\n".join(lines)
+
+    def si(self) -> dict[str, float]:
+        """Every parameter in SI units under its SI name (bias_max_dps=2 -> bias_max=0.0349), bools as 0/1."""
+        return {units.si_name(f.name, f.metadata["unit"]): units.to_si(float(getattr(self, f.name)),
+                                                                       f.metadata["unit"])
+                for f in dataclasses.fields(self)}
 
 
 def _parse(f, text: str):
@@ -78,7 +87,8 @@ def _parse(f, text: str):
     try:
         return kind(text)
     except ValueError:
-        raise ParamError(f"parameter {f.name}: {text!r} is not a{'n' if kind is int else ''} {kind.__name__}") from None
+        article = "an" if kind is int else "a"
+        raise ParamError(f"parameter {f.name}: {text!r} is not {article} {kind.__name__}") from None
 
 
 def _coerce(f, value):
@@ -97,36 +107,39 @@ def _check_range(f, value) -> None:
     ok = ((m.get("ge") is None or value >= m["ge"]) and (m.get("gt") is None or value > m["gt"])
           and (m.get("le") is None or value <= m["le"]) and (m.get("lt") is None or value < m["lt"]))
     if not ok:
-        raise ParamError(f"parameter {f.name}={value!r} is out of range: must be {_range_text(f)}")
+        raise ParamError(f"parameter {f.name}={value!r} is out of range: must be {range_text(f)}")
 
 
-def _range_text(f) -> str:
+def range_text(f, ops=((">=", "ge"), (">", "gt"), ("<=", "le"), ("<", "lt"))) -> str:
+    """A field's valid range as text, e.g. '>= 0.0 and <= 1.0' ('' when any value is valid)."""
     m = f.metadata
-    parts = [f"{op} {m[key]}" for key, op in (("ge", ">="), ("gt", ">"), ("le", "<="), ("lt", "<"))
-             if m.get(key) is not None]
-    return " and ".join(parts)
+    return " and ".join(f"{op} {m[key]}" for op, key in ops if m.get(key) is not None)
 
 
-def normalize(v) -> tuple[float, float, float]:
-    """v / |v| for a 3-vector of floats (hypot, so neither tiny nor huge readings lose precision)."""
-    n = math.hypot(v[0], v[1], v[2])
-    return (v[0] / n, v[1] / n, v[2] / n)
+@dataclass
+class Batch:
+    """A filter's outputs for n samples, as update() would have given them one by one."""
+
+    up: np.ndarray  # (n, 3) unit "up" in the sensor frame (the seed's Rest)
+    q: np.ndarray  # (n, 4) sensor-to-earth w, x, y, z (earth z up); yaw zero where the filter has none
+    bias: np.ndarray | None  # (n, 3) gyro bias estimate, rad/s; None for filters that estimate none
+    flags: np.ndarray  # (n,) u4, the filter's attitude flags
 
 
 class Filter:
-    """A 6D attitude filter: feed update() one calibrated sample at a time, read up / quaternion.
+    """A 6D attitude filter: run_batch() many samples or update() one; read up, quaternion and bias.
 
-    Subclasses set `name` and `Params`, keep their state in reset(), and implement
-    _initialise(gyro, acc) (set the attitude from one accelerometer reading) and
-    _step(gyro, acc, dt) -> flags (acc is None when the accelerometer is not trusted); those
-    whose state depends on the gyro beyond propagation override _step_without_gyro too.
-    The base class guards the inputs, so _step only ever sees finite, plausible values.
+    Two kinds implement it: driver.KernelFilter (the state is a typed record moved by compiled code)
+    and library.LibraryFilter (the state lives in a library stepped from Python). Both put every
+    sample through the driver's guard, so a step only ever sees finite, plausible values, and its
+    numeric safety net, so a broken state is never published. An offline_only filter needs the
+    whole recording at once (run_batch); the live service refuses it.
     """
 
     name: ClassVar[str] = ""
     Params: ClassVar[type[Params]] = Params
-    # False: the filter keeps only "up" and its quaternion is derived from it with yaw zero.
-    native_quaternion: ClassVar[bool] = False
+    offline_only: ClassVar[bool] = False
+    has_bias: ClassVar[bool] = False  # the bias output holds an estimate (HAS_BIAS)
 
     def __init__(self, params: Params | None = None):
         if params is None:
@@ -138,10 +151,18 @@ class Filter:
 
     def reset(self) -> None:
         """Back to the state of a fresh filter: uninitialised, up = (0, 0, 1), counters at zero."""
-        self.initialised = False
-        self.rejected = dict.fromkeys(REASONS, 0)
+        self._counts = np.zeros(len(REASONS), dtype=np.int64)
 
-    # -- outputs ------------------------------------------------------------------------------------
+    @property
+    def rejected(self) -> dict[str, int]:
+        """Samples rejected (and re-initialisations) since reset, by reason."""
+        return dict(zip(REASONS, self._counts.tolist()))
+
+    @property
+    def initialised(self) -> bool:
+        """Whether a trusted accelerometer reading has set the attitude since reset or the last time jump."""
+        raise NotImplementedError
+
     @property
     def up(self) -> tuple[float, float, float]:
         """Unit "up" direction in the sensor frame (the seed's Rest)."""
@@ -149,99 +170,51 @@ class Filter:
 
     @property
     def quaternion(self) -> tuple[float, float, float, float]:
-        """Sensor-to-earth rotation w, x, y, z (earth z up); yaw zero unless native_quaternion."""
-        return tuple(frames.quat_from_up(np.array(self.up)).tolist())
+        """Sensor-to-earth rotation w, x, y, z (earth z up); yaw zero for filters that keep only up."""
+        raise NotImplementedError
 
     @property
     def bias(self) -> tuple[float, float, float] | None:
         """Gyro bias estimate, rad/s, or None for filters that do not estimate one."""
-        return None
+        raise NotImplementedError
 
-    # -- the step -----------------------------------------------------------------------------------
+    def run_batch(self, gyro, acc, dt, acc_trusted=None, gyro_trusted=None) -> Batch:
+        """Fuse n samples: gyro (n, 3) rad/s, acc (n, 3) m/s², dt (n,) s since the previous sample.
+
+        dt[0] counts from the last sample accepted before this batch; a rejected sample's time is
+        carried over, so each step sees the time since the last accepted sample. acc_trusted (n,)
+        False (e.g. a saturated accelerometer): propagate with the gyro only (ACC_IGNORED);
+        gyro_trusted False (a saturated gyro): the gyro does not move the state, the accelerometer
+        alone corrects it (GYRO_SKIPPED). None: all trusted. The state carries over to the next call.
+        """
+        raise NotImplementedError
+
     def update(self, gyro, acc, dt: float, acc_trusted: bool = True, gyro_trusted: bool = True) -> int:
         """Fuse one sample (gyro rad/s, acc m/s², dt s since the last accepted sample); return its flags.
 
-        acc_trusted=False (e.g. a saturated accelerometer) propagates with the gyro only.
-        gyro_trusted=False (e.g. a saturated gyro) propagates nothing: the gyro does not move the
-        state, the accelerometer alone corrects it with the filter's usual weighting (GYRO_SKIPPED).
-        An untrusted reading is not used, so it is not checked either.
-        dt is not used by the sample that initialises the filter.
+        The same as run_batch on that one sample. An untrusted reading is not used, so it is not
+        checked either; dt is not used by the sample that initialises the filter.
         """
-        reason = self._check(gyro if gyro_trusted else None, acc if acc_trusted else None, dt)
-        flags = HAS_BIAS if self.bias is not None else 0
-        if reason is not None:
-            self.rejected[reason] += 1
-            return flags | INPUT_REJECTED
-        if not acc_trusted:
-            flags |= ACC_IGNORED
-        if not gyro_trusted:
-            flags |= GYRO_SKIPPED
-            gyro = NO_RATE
-        if self.initialised and (dt > self.params.max_dt or dt < -self.params.max_dt):
-            # A clock jump (either way): integrating the gyro over it is meaningless, start again.
-            self.rejected["time_jump"] += 1
-            self.initialised = False
-            flags |= GAP
-        if not self.initialised:
-            if acc_trusted:
-                self._initialise(gyro, acc)
-                self.initialised = True
-            return flags | GYRO_SKIPPED
-        before = self.up
-        if gyro_trusted:
-            flags |= self._step(gyro, acc if acc_trusted else None, dt)
-        else:
-            flags |= self._step_without_gyro(acc if acc_trusted else None, dt)
-        if not _is_unit(self.up):
-            # Never publish a broken state: restart from the last good one, as if the accelerometer read it.
-            self.rejected["numeric"] += 1
-            rejected = self.rejected
-            self.reset()
-            self.rejected = rejected
-            self._initialise((0.0, 0.0, 0.0), before)
-            self.initialised = True
-            flags |= INPUT_REJECTED
-        return flags
-
-    def _check(self, gyro, acc, dt) -> str | None:
-        """The reason to reject this sample, or None; gyro or acc is None when it is not going to be used."""
-        if gyro is not None:
-            gx, gy, gz = float(gyro[0]), float(gyro[1]), float(gyro[2])
-            if not (math.isfinite(gx) and math.isfinite(gy) and math.isfinite(gz)):
-                return "gyro_nonfinite"
-            if math.hypot(gx, gy, gz) > MAX_GYRO:
-                return "gyro_absurd"
-        if acc is not None:
-            ax, ay, az = float(acc[0]), float(acc[1]), float(acc[2])
-            if not (math.isfinite(ax) and math.isfinite(ay) and math.isfinite(az)):
-                return "acc_nonfinite"
-            norm = math.hypot(ax, ay, az)
-            if norm == 0.0:
-                return "acc_zero"
-            if norm > MAX_ACC:
-                return "acc_absurd"
-        if self.initialised and not (dt > 0.0) and not (dt < -self.params.max_dt):
-            return "time_not_increasing"  # also catches a NaN dt
-        return None
-
-    def _initialise(self, gyro, acc) -> None:
-        raise NotImplementedError
-
-    def _step(self, gyro, acc, dt: float) -> int:
-        raise NotImplementedError
-
-    def _step_without_gyro(self, acc, dt: float) -> int:
-        """A step the gyro does not move: the accelerometer alone corrects (acc None: nothing changes).
-
-        By default _step with the rate that propagates nothing: the filter's own bias estimate,
-        which it subtracts, or zero. Filters that keep other gyro-driven state override this.
-        """
-        if acc is None:
-            return 0
-        return self._step(self.bias or NO_RATE, acc, dt)
+        if self.offline_only:
+            raise TypeError(f"{self.name} is offline-only: it needs the whole recording (run_batch), "
+                            "not one sample at a time")
+        out = self.run_batch(np.array([gyro], dtype=float), np.array([acc], dtype=float), np.array([dt], dtype=float),
+                             np.array([acc_trusted]), np.array([gyro_trusted]))
+        return int(out.flags[0])
 
 
-def _is_unit(v) -> bool:
+def unit_quat_and_up(q) -> tuple[tuple, tuple]:
+    """A library's quaternion (any precision) renormalised in double, and its up, R(q)ᵀ·[0, 0, 1]."""
+    w, x, y, z = float(q[0]), float(q[1]), float(q[2]), float(q[3])
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    ux, uy, uz = 2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z
+    m = math.hypot(ux, uy, uz)
+    return (w, x, y, z), (ux / m, uy / m, uz / m)
+
+
+def is_unit(v) -> bool:
+    """Finite and of norm 1 within 1e-9: what the safety net lets through."""
     n = math.hypot(*v)
     return math.isfinite(n) and abs(n - 1.0) < 1e-9
 

@@ -31,61 +31,66 @@ intervals, with the time constant adapted to the measured linear acceleration.
 import math
 from dataclasses import dataclass
 
-import numba
 import numpy as np
-from imubus_contract.messages import INPUT_REJECTED
 
+from . import driver
 from .base import Params, param, register
-from .kernels import INIT, STEP, CompiledFilter, is_unit, normalise4, rotate_body, up_from_quat
-
-DEG = math.pi / 180.0
+from .geometry import kernel, normalise4, rotate_body, up_from_quat
 
 
 @dataclass(frozen=True)
 class InertialParams(Params):
     """Time constants, thresholds and bias-noise targets of the almost-inertial low-pass filter."""
 
-    tau_acc: float = param(3.0, gt=0.0, help="s; time constant of the accelerometer low-pass in the almost-inertial "
-                                             "frame while the sensor is accelerated: longer averages out longer "
-                                             "translations, but lets a gyro error act for longer")
-    tau_min: float = param(1.0, gt=0.0, help="s; the time constant when there is no linear acceleration (only the "
-                                             "gyro's errors then matter); tau_min >= tau_acc: always tau_acc")
-    motion_level: float = param(0.5, gt=0.0, help="m/s²; rms linear acceleration (seen in the almost-inertial frame) "
-                                                  "at which the time constant is halfway from tau_min to tau_acc")
-    bias_sigma_init: float = param(0.5, ge=0.0, help="deg/s; bias uncertainty at start (a calibrated gyro)")
-    bias_walk: float = param(0.1, gt=0.0, help="deg/s; the bias may drift by this over bias_forgetting")
-    bias_forgetting: float = param(100.0, gt=0.0, help="s; time over which the bias drifts by bias_walk")
-    bias_sigma_motion: float = param(0.1, gt=0.0, help="deg/s; settled bias uncertainty while moving: sets how "
-                                                       "much a motion measurement weighs")
-    bias_sigma_rest: float = param(0.03, gt=0.0, help="deg/s; settled bias uncertainty at rest")
-    vertical_weight: float = param(1e-4, ge=0.0, help="weight (relative to a motion measurement) of the pseudo-"
-                                                      "measurement holding the unobservable vertical bias at zero")
-    bias_max: float = param(2.0, ge=0.0, help="deg/s; the bias estimate is clipped to ±this per axis")
-    motion_window: float = param(1.0, gt=0.0, help="s; time constant of the running linear-acceleration level "
-                                                   "(a couple of periods of a hand's motion)")
-    rest_gyro: float = param(2.0, gt=0.0, help="deg/s; at rest the rate stays within this of its rest_tau mean")
-    rest_acc: float = param(0.5, gt=0.0, help="m/s²; at rest the accelerometer stays within this of its rest_tau mean")
-    rest_time: float = param(1.5, gt=0.0, help="s; that long within both before the gyro reading counts as the bias")
-    rest_tau: float = param(0.5, gt=0.0, help="s; averaging time of the rest detector (a few tremor periods)")
-    gyro_z_absent: bool = param(False, help="the gyro has no Z axis (a GYRO_Z_ABSENT stream): gz is taken as 0 and "
-                                            "no Z bias is estimated")
+    tau_acc: float = param(3.0, unit="s", gt=0.0,
+                           help="time constant of the accelerometer low-pass in the almost-inertial frame while the "
+                                "sensor is accelerated: longer averages out longer translations, but lets a gyro "
+                                "error act for longer")
+    tau_min: float = param(1.0, unit="s", gt=0.0,
+                           help="the time constant when there is no linear acceleration (only the gyro's errors then "
+                                "matter); tau_min >= tau_acc: always tau_acc")
+    motion_level: float = param(0.5, unit="m/s²", gt=0.0,
+                                help="rms linear acceleration (seen in the almost-inertial frame) at which the time "
+                                     "constant is halfway from tau_min to tau_acc")
+    bias_sigma_init_dps: float = param(0.5, unit="deg/s", ge=0.0,
+                                       help="bias uncertainty at start (a calibrated gyro)")
+    bias_walk_dps: float = param(0.1, unit="deg/s", gt=0.0, help="the bias may drift by this over bias_forgetting")
+    bias_forgetting: float = param(100.0, unit="s", gt=0.0, help="time over which the bias drifts by bias_walk_dps")
+    bias_sigma_motion_dps: float = param(0.1, unit="deg/s", gt=0.0,
+                                         help="settled bias uncertainty while moving: sets how much a motion "
+                                              "measurement weighs")
+    bias_sigma_rest_dps: float = param(0.03, unit="deg/s", gt=0.0, help="settled bias uncertainty at rest")
+    vertical_weight: float = param(1e-4, ge=0.0,
+                                   help="weight (relative to a motion measurement) of the pseudo-measurement holding "
+                                        "the unobservable vertical bias at zero")
+    bias_max_dps: float = param(2.0, unit="deg/s", ge=0.0, help="the bias estimate is clipped to ±this per axis")
+    motion_window: float = param(1.0, unit="s", gt=0.0,
+                                 help="time constant of the running linear-acceleration level (a couple of periods "
+                                      "of a hand's motion)")
+    rest_gyro_dps: float = param(2.0, unit="deg/s", gt=0.0,
+                                 help="at rest the rate stays within this of its rest_tau mean")
+    rest_acc: float = param(0.5, unit="m/s²", gt=0.0,
+                            help="at rest the accelerometer stays within this of its rest_tau mean")
+    rest_time: float = param(1.5, unit="s", gt=0.0,
+                             help="that long within both before the gyro reading counts as the bias")
+    rest_tau: float = param(0.5, unit="s", gt=0.0, help="averaging time of the rest detector (a few tremor periods)")
+    gyro_z_absent: bool = param(False,
+                                help="the gyro has no Z axis (a GYRO_Z_ABSENT stream): gz is taken as 0 and no Z "
+                                     "bias is estimated")
 
 
-# p indices
-(_TAU, _TMIN, _ML, _MWIN, _BS0, _BV, _BSM, _BSR, _VW, _BMAX, _RG, _RA, _RT, _RTAU, _ZABS) = range(15)
-# s layout
-_QG, _QA, _B, _P = 0, 4, 8, 11  # q_g (4), q_a (4), bias rad/s (3), bias covariance 3×3 row-major (9)
-_LP = 20  # 3 channels × 4 Butterworth states: the accelerometer in I (m/s²)
-_BLP = 32  # 2 channels × 4 Butterworth states: the horizontal rows of R(q)·b̂ (rad/s)
-_RLP = 40  # 9 channels × 4 Butterworth states: R(q) low-passed like the accelerometer
-_RGYR, _RACC, _RTIME = 76, 79, 82  # rest detector: rest_tau means of gyro and acc, time at rest (s)
-_LLEV = 83  # running mean of the squared linear acceleration in I, m²/s⁴
-_WARM, _NWARM = 84, 85  # time (s) and accelerometer samples since the filter (re)started
-_SIZE = 86
+# q_g: sensor to I; q_a: I to earth (no yaw); bias (rad/s) and its covariance; the Butterworth states
+# x[n-1], x[n-2], y[n-1], y[n-2] of the accelerometer in I (m/s², per axis), of the horizontal rows of
+# R(q)·b̂ (rad/s) and of R(q) itself; the rest detector's rest_tau means of gyro (rad/s) and acc (m/s²)
+# and the time at rest (s); the running mean square of the linear acceleration in I (m²/s⁴); the time
+# (s) and accelerometer samples since the filter (re)started.
+STATE = driver.state_dtype(("q_g", 4), ("q_a", 4), ("bias", 3), ("bias_cov", (3, 3)), ("acc_lp", (3, 4)),
+                           ("bias_lp", (2, 4)), ("rot_lp", (9, 4)), ("rest_gyro", 3), ("rest_acc", 3),
+                           ("rest_time", ()), ("motion", ()), ("warm_time", ()), ("warm_samples", ()))
 SQRT2 = math.sqrt(2.0)
 
 
-@numba.njit(cache=True)
+@kernel
 def _butter(tau, dt, coef):
     """2nd-order Butterworth low-pass of time constant tau (s) at interval dt: b0, b1, b2, a1, a2 (bilinear)."""
     fc = SQRT2 / (2.0 * math.pi * tau)  # Hz; VQF's choice: the step response settles like a first order of tau
@@ -96,39 +101,39 @@ def _butter(tau, dt, coef):
     coef[3], coef[4] = 2.0 * (c * c - 1.0) / d, (1.0 - SQRT2 * c + c * c) / d
 
 
-@numba.njit(cache=True)
-def _lp(s, k, x, coef):
-    """One sample x through the Butterworth whose states are s[k:k+4] = x[n-1], x[n-2], y[n-1], y[n-2].
+@kernel
+def _lp(z, x, coef):
+    """One sample x through the Butterworth whose states are z = x[n-1], x[n-2], y[n-1], y[n-2].
 
     Direct form I: its state does not depend on the coefficients, so a changing dt changes the
     filter, not its memory.
     """
-    y = coef[0] * x + coef[1] * s[k] + coef[2] * s[k + 1] - coef[3] * s[k + 2] - coef[4] * s[k + 3]
-    s[k + 1], s[k] = s[k], x
-    s[k + 3], s[k + 2] = s[k + 2], y
+    y = coef[0] * x + coef[1] * z[0] + coef[2] * z[1] - coef[3] * z[2] - coef[4] * z[3]
+    z[1], z[0] = z[0], x
+    z[3], z[2] = z[2], y
     return y
 
 
-@numba.njit(cache=True)
-def _lp_hold(s, k, x):
+@kernel
+def _lp_hold(z, x):
     """The Butterworth at rest at input x (its DC gain is 1)."""
-    s[k] = s[k + 1] = s[k + 2] = s[k + 3] = x
+    z[0] = z[1] = z[2] = z[3] = x
 
 
-@numba.njit(cache=True)
-def _lp_or_mean(s, k, x, coef, count):
+@kernel
+def _lp_or_mean(z, x, coef, count):
     """The Butterworth, or while warming up (count > 0) the mean of the count inputs so far, held in its states.
 
     A start from the mean of the first tau_acc seconds is not thrown by one bad first reading.
     """
     if count <= 0.0:
-        return _lp(s, k, x, coef)
-    m = s[k + 2] + (x - s[k + 2]) / count
-    _lp_hold(s, k, m)
+        return _lp(z, x, coef)
+    m = z[2] + (x - z[2]) / count
+    _lp_hold(z, m)
     return m
 
 
-@numba.njit(cache=True)
+@kernel
 def _rot(q, v, out):
     """out = R(q)·v for a unit quaternion q (w, x, y, z)."""
     w, x, y, z = q[0], q[1], q[2], q[3]
@@ -137,7 +142,7 @@ def _rot(q, v, out):
     out[2] = 2 * (x * z - w * y) * v[0] + 2 * (y * z + w * x) * v[1] + (1 - 2 * (x * x + y * y)) * v[2]
 
 
-@numba.njit(cache=True)
+@kernel
 def _mul(a, b, out):
     """out = a ⊗ b."""
     aw, ax, ay, az = a[0], a[1], a[2], a[3]
@@ -146,7 +151,7 @@ def _mul(a, b, out):
                aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw, out)
 
 
-@numba.njit(cache=True)
+@kernel
 def _matrix(q, out):
     """out (3×3) = R(q)."""
     unit = np.zeros(3)
@@ -158,70 +163,62 @@ def _matrix(q, out):
         out[0, j], out[1, j], out[2, j] = col[0], col[1], col[2]
 
 
-@numba.njit(cache=True)
-def _fresh(s, p):
-    s[:] = 0.0
-    s[_QG] = s[_QA] = 1.0
-    for i in range(3):
-        if i < 2 or p[_ZABS] == 0.0:
-            s[_P + 4 * i] = p[_BS0] * p[_BS0]
-
-
-@numba.njit(cache=True)
-def _init(s, p, acc):
+@kernel
+def _init(s, p, gyro, acc):
     """q_g from one reading (the yaw-zero attitude), q_a = 1, the low-pass at that reading; bias kept."""
     n = math.hypot(math.hypot(acc[0], acc[1]), acc[2])
     ux, uy, uz = acc[0] / n, acc[1] / n, acc[2] / n
     roll = math.atan2(uy, uz)
     pitch = math.atan2(-ux, math.hypot(uy, uz))
     cr, sr, cp, sp = math.cos(roll / 2), math.sin(roll / 2), math.cos(pitch / 2), math.sin(pitch / 2)
-    s[_QG], s[_QG + 1], s[_QG + 2], s[_QG + 3] = cr * cp, sr * cp, cr * sp, -sr * sp
-    s[_QA], s[_QA + 1], s[_QA + 2], s[_QA + 3] = 1.0, 0.0, 0.0, 0.0
+    s.q_g[0], s.q_g[1], s.q_g[2], s.q_g[3] = cr * cp, sr * cp, cr * sp, -sr * sp
+    s.q_a[0], s.q_a[1], s.q_a[2], s.q_a[3] = 1.0, 0.0, 0.0, 0.0
     for i in range(3):
-        _lp_hold(s, _LP + 4 * i, n if i == 2 else 0.0)
-        s[_RACC + i] = acc[i]
-        s[_RGYR + i] = 0.0
+        _lp_hold(s.acc_lp[i], n if i == 2 else 0.0)
+        s.rest_acc[i] = acc[i]
+        s.rest_gyro[i] = 0.0
     q6 = np.empty(4)
-    _mul(s[_QA:_QA + 4], s[_QG:_QG + 4], q6)
+    _mul(s.q_a, s.q_g, q6)
     rb = np.empty(3)
-    _rot(q6, s[_B:_B + 3], rb)
+    _rot(q6, s.bias, rb)
     for i in range(2):
-        _lp_hold(s, _BLP + 4 * i, rb[i])
+        _lp_hold(s.bias_lp[i], rb[i])
     H = np.empty((3, 3))
     _matrix(q6, H)
     for k in range(9):
-        _lp_hold(s, _RLP + 4 * k, H[k // 3, k % 3])
-    s[_RTIME] = 0.0
-    s[_LLEV] = 0.0
-    s[_WARM] = s[_NWARM] = 0.0
+        _lp_hold(s.rot_lp[k], H[k // 3, k % 3])
+    s.rest_time = 0.0
+    s.motion = 0.0
+    s.warm_time = s.warm_samples = 0.0
 
 
-@numba.njit(cache=True)
+@kernel
 def _rest(s, p, gyro, acc, dt):
     """Whether the sensor has been at rest for rest_time: gyro and acc within thresholds of their means."""
-    k = -math.expm1(-dt / p[_RTAU])
+    k = -math.expm1(-dt / p.rest_tau)
     dg = da = 0.0
-    axes = 2 if p[_ZABS] != 0.0 else 3  # a missing z channel says nothing about rest
+    gm, am = s.rest_gyro, s.rest_acc
+    axes = 2 if p.gyro_z_absent != 0.0 else 3  # a missing z channel says nothing about rest
     for i in range(3):
-        s[_RACC + i] += k * (acc[i] - s[_RACC + i])
-        da += (acc[i] - s[_RACC + i]) ** 2
+        am[i] += k * (acc[i] - am[i])
+        da += (acc[i] - am[i]) ** 2
     for i in range(axes):
-        s[_RGYR + i] += k * (gyro[i] - s[_RGYR + i])
-        dg += (gyro[i] - s[_RGYR + i]) ** 2
+        gm[i] += k * (gyro[i] - gm[i])
+        dg += (gyro[i] - gm[i]) ** 2
     mean_rate = 0.0
     for i in range(axes):
-        mean_rate = max(mean_rate, abs(s[_RGYR + i]))
-    if dg < p[_RG] * p[_RG] and da < p[_RA] * p[_RA] and mean_rate < p[_RG]:
-        s[_RTIME] += dt
+        mean_rate = max(mean_rate, abs(gm[i]))
+    if dg < p.rest_gyro * p.rest_gyro and da < p.rest_acc * p.rest_acc and mean_rate < p.rest_gyro:
+        s.rest_time += dt
     else:
-        s[_RTIME] = 0.0
-    return s[_RTIME] >= p[_RT]
+        s.rest_time = 0.0
+    return s.rest_time >= p.rest_time
 
 
-@numba.njit(cache=True)
+@kernel
 def _bias_update(s, H, e, w):
     """Kalman update of the bias with measurement rows H (3×3), innovation e (3,), variances w (3,)."""
-    P = s[_P:_P + 9].reshape(3, 3)
+    P = s.bias_cov
     PHt = np.empty((3, 3))
     for i in range(3):
         for j in range(3):
@@ -242,7 +239,7 @@ def _bias_update(s, H, e, w):
         for j in range(3):
             K[i, j] = PHt[i, 0] * Si[0, j] + PHt[i, 1] * Si[1, j] + PHt[i, 2] * Si[2, j]
     for i in range(3):
-        s[_B + i] += K[i, 0] * e[0] + K[i, 1] * e[1] + K[i, 2] * e[2]
+        s.bias[i] += K[i, 0] * e[0] + K[i, 1] * e[1] + K[i, 2] * e[2]
     # P = P - K H P, symmetrised
     KHP = np.empty((3, 3))
     for i in range(3):
@@ -255,37 +252,37 @@ def _bias_update(s, H, e, w):
             P[j, i] = v
 
 
-@numba.njit(cache=True)
+@kernel
 def _step(s, p, gyro, acc, has_gyro, has_acc, dt):
     """Gyro strapdown into I; with a trusted accelerometer: low-pass in I, inclination correction, bias update."""
-    zabs = p[_ZABS] != 0.0
-    b = s[_B:_B + 3]
+    zabs = p.gyro_z_absent != 0.0
+    b = s.bias
     if has_gyro:
-        rotate_body(s[_QG:_QG + 4], gyro[0] - b[0], gyro[1] - b[1], 0.0 if zabs else gyro[2] - b[2], dt)
+        rotate_body(s.q_g, gyro[0] - b[0], gyro[1] - b[1], 0.0 if zabs else gyro[2] - b[2], dt)
     if not has_acc:
         return 0
     a_i = np.empty(3)
-    _rot(s[_QG:_QG + 4], acc, a_i)
+    _rot(s.q_g, acc, a_i)
     # In I gravity stands still: what the reading adds to the low-pass output is linear acceleration.
     lin2 = 0.0
     for i in range(3):
-        lin2 += (a_i[i] - s[_LP + 4 * i + 2]) ** 2
-    s[_LLEV] += -math.expm1(-dt / p[_MWIN]) * (lin2 - s[_LLEV])
-    tau = p[_TAU]
-    if p[_TMIN] < tau:
-        x = s[_LLEV] / (s[_LLEV] + p[_ML] * p[_ML])
-        tau = p[_TMIN] + (tau - p[_TMIN]) * x
+        lin2 += (a_i[i] - s.acc_lp[i, 2]) ** 2
+    s.motion += -math.expm1(-dt / p.motion_window) * (lin2 - s.motion)
+    tau = p.tau_acc
+    if p.tau_min < tau:
+        x = s.motion / (s.motion + p.motion_level * p.motion_level)
+        tau = p.tau_min + (tau - p.tau_min) * x
     coef = np.empty(5)
     _butter(tau, dt, coef)
-    s[_WARM] += dt
-    s[_NWARM] += 1.0
+    s.warm_time += dt
+    s.warm_samples += 1.0
     # Warming up: the initialising reading counts as the first of the mean.
-    count = s[_NWARM] + 1.0 if s[_WARM] < p[_TAU] else 0.0
+    count = s.warm_samples + 1.0 if s.warm_time < p.tau_acc else 0.0
     lp = np.empty(3)
     for i in range(3):
-        lp[i] = _lp_or_mean(s, _LP + 4 * i, a_i[i], coef, count)
+        lp[i] = _lp_or_mean(s.acc_lp[i], a_i[i], coef, count)
     a_e = np.empty(3)
-    _rot(s[_QA:_QA + 4], lp, a_e)
+    _rot(s.q_a, lp, a_e)
     n = math.sqrt(a_e[0] * a_e[0] + a_e[1] * a_e[1] + a_e[2] * a_e[2])
     corr = np.zeros(2)  # the correction's rotation vector (earth x, y), rad
     if n > 0.0:
@@ -301,27 +298,27 @@ def _step(s, p, gyro, acc, has_gyro, has_acc, dt):
             angle = 2.0 * math.atan2(half, c[0])
             corr[0], corr[1] = angle * c[1] / half, angle * c[2] / half
         qa = np.empty(4)
-        _mul(c, s[_QA:_QA + 4], qa)
-        s[_QA:_QA + 4] = qa
+        _mul(c, s.q_a, qa)
+        s.q_a[:] = qa
     # Gyro bias: the Kalman filter on b, its noises in physical units.
     q6 = np.empty(4)
-    _mul(s[_QA:_QA + 4], s[_QG:_QG + 4], q6)
+    _mul(s.q_a, s.q_g, q6)
     # The correction answers LP(R·b): with b constant that is LP(R)·b, so H = LP(R).
     H = np.empty((3, 3))
     _matrix(q6, H)
     rb = np.empty(3)
     _rot(q6, b, rb)
-    blp0 = _lp_or_mean(s, _BLP, rb[0], coef, count)
-    blp1 = _lp_or_mean(s, _BLP + 4, rb[1], coef, count)
+    blp0 = _lp_or_mean(s.bias_lp[0], rb[0], coef, count)
+    blp1 = _lp_or_mean(s.bias_lp[1], rb[1], coef, count)
     for k in range(9):
-        H[k // 3, k % 3] = _lp_or_mean(s, _RLP + 4 * k, H[k // 3, k % 3], coef, count)
+        H[k // 3, k % 3] = _lp_or_mean(s.rot_lp[k], H[k // 3, k % 3], coef, count)
     for i in range(3):
         rb[i] = H[i, 0] * b[0] + H[i, 1] * b[1] + H[i, 2] * b[2]
     if zabs:
         for i in range(3):
             H[i, 2] = 0.0
-    P = s[_P:_P + 9].reshape(3, 3)
-    v = p[_BV] * dt  # variance gained per step (rad²/s²)
+    P = s.bias_cov
+    v = p.bias_walk * p.bias_walk / p.bias_forgetting * dt  # variance gained per step (rad²/s²)
     for i in range(3):
         if i < 2 or not zabs:
             P[i, i] += v
@@ -332,10 +329,10 @@ def _step(s, p, gyro, acc, has_gyro, has_acc, dt):
         for i in range(3):
             for j in range(3):
                 H[i, j] = 1.0 if i == j else 0.0
-            e[i] = s[_RGYR + i] - b[i]
+            e[i] = s.rest_gyro[i] - b[i]
         if zabs:
             e[2] = 0.0
-        pr = p[_BSR] * p[_BSR]
+        pr = p.bias_sigma_rest * p.bias_sigma_rest
         w[:] = pr * pr / v + pr  # the steady-state variance under this measurement is then pr
         if zabs:
             w[2] = 1e30
@@ -345,57 +342,40 @@ def _step(s, p, gyro, acc, has_gyro, has_acc, dt):
         e[0] = -corr[0] / dt + blp0 - rb[0]
         e[1] = -corr[1] / dt + blp1 - rb[1]
         e[2] = -rb[2]
-        pm = p[_BSM] * p[_BSM]
+        pm = p.bias_sigma_motion * p.bias_sigma_motion
         wm = pm * pm / v + pm
         w[0] = w[1] = wm
-        w[2] = wm / p[_VW] if p[_VW] > 0.0 else 1e30
-        lim = p[_BMAX]
+        w[2] = wm / p.vertical_weight if p.vertical_weight > 0.0 else 1e30
+        lim = p.bias_max
         for i in range(3):
             e[i] = min(max(e[i], -lim), lim)  # also bounds what the first, large corrections can do
         _bias_update(s, H, e, w)
-    lim = p[_BMAX]
-    p0 = p[_BS0] * p[_BS0]
+    lim = p.bias_max
+    p0 = p.bias_sigma_init * p.bias_sigma_init
     for i in range(3):
-        s[_B + i] = min(max(s[_B + i], -lim), lim)
+        b[i] = min(max(b[i], -lim), lim)
         P[i, i] = min(P[i, i], p0)
     if zabs:
-        s[_B + 2] = 0.0
+        b[2] = 0.0
         for i in range(3):
             P[2, i] = P[i, 2] = 0.0
     return 0
 
 
-@numba.njit(cache=True)
-def _out(s, up, q, bias):
-    _mul(s[_QA:_QA + 4], s[_QG:_QG + 4], q)
-    up_from_quat(q, up)
-    bias[:] = s[_B:_B + 3]
+@kernel
+def _output(s, o):
+    _mul(s.q_a, s.q_g, o.q)
+    up_from_quat(o.q, o.up)
+    o.bias[:] = s.bias
 
 
-@numba.njit(cache=True)
-def _run(s, p, action, gyro, acc, dt, acc_ok, gyro_ok, up, q, bias, step_flags):
-    """The batch loop: INIT/STEP samples move the state, the others republish it; returns numeric restarts."""
-    numeric = 0
-    before = np.empty(3)
-    for i in range(len(action)):
-        a = action[i]
-        if a == INIT:
-            _init(s, p, acc[i])
-        elif a == STEP:
-            _out(s, before, q[i], bias[i])
-            step_flags[i] = _step(s, p, gyro[i], acc[i], gyro_ok[i], acc_ok[i], dt[i])
-            _out(s, up[i], q[i], bias[i])
-            if not (is_unit(up[i]) and np.all(np.isfinite(s))):
-                numeric += 1
-                _fresh(s, p)
-                _init(s, p, before)
-                step_flags[i] |= INPUT_REJECTED
-        _out(s, up[i], q[i], bias[i])
-    return numeric
+@kernel
+def _loop(s, flat, fresh, p, inp, out, counts):
+    driver.loop(_init, _step, _output, s, flat, fresh, p, inp, out, counts, True)
 
 
 @register
-class Inertial(CompiledFilter):
+class Inertial(driver.KernelFilter):
     """Accelerometer low-passed in the gyro's almost-inertial frame, with rest and motion gyro-bias estimation.
 
     Assumes that linear accelerations integrate to bounded velocity changes (they average out over
@@ -412,20 +392,12 @@ class Inertial(CompiledFilter):
 
     name = "inertial"
     Params = InertialParams
-    HAS_BIAS = True
-    STATE_SIZE = _SIZE
-    native_quaternion = True
-    _k_fresh, _k_init, _k_step, _k_out, _k_run = _fresh, _init, _step, _out, _run
+    STATE = STATE
+    has_bias = True
+    _loop = _loop
 
-    def _params(self) -> np.ndarray:
-        p = self.params
-        walk = p.bias_walk * DEG
-        return np.array([p.tau_acc, p.tau_min, p.motion_level, p.motion_window, p.bias_sigma_init * DEG,
-                         walk * walk / p.bias_forgetting, p.bias_sigma_motion * DEG, p.bias_sigma_rest * DEG,
-                         p.vertical_weight, p.bias_max * DEG, p.rest_gyro * DEG, p.rest_acc, p.rest_time, p.rest_tau,
-                         1.0 if p.gyro_z_absent else 0.0])
-
-    def _publish(self) -> None:
-        super()._publish()
-        if not np.all(np.isfinite(self._s)):
-            self._up_t = (math.nan,) * 3  # a broken state: update()'s safety net catches it
+    def fresh(self, s) -> None:
+        s["q_g"][0] = s["q_a"][0] = 1.0
+        axes = 2 if self.params.gyro_z_absent else 3
+        sigma = self.params.si()["bias_sigma_init"]
+        s["bias_cov"][range(axes), range(axes)] = sigma * sigma

@@ -16,70 +16,66 @@ renormalised after each update and its covariance projected onto the tangent pla
 import math
 from dataclasses import dataclass
 
-import numba
 import numpy as np
-from imubus_contract.messages import INPUT_REJECTED
+from imubus_contract.units import STANDARD_GRAVITY as G
 
+from . import driver
 from .base import Params, param, register
-from .kernels import INIT, STEP, CompiledFilter, is_unit, quat_from_up
-
-G = 9.80665  # m/s²
+from .geometry import kernel, quat_from_up
 
 
 @dataclass(frozen=True)
 class KalmanParams(Params):
     """Noise model of the gravity Kalman filter, in physical units."""
 
-    gyro_noise: float = param(0.003, gt=0.0, help="rad/s/√Hz; effective gyro error density: white noise plus the "
-                                                   "bias instability and vibration of a consumer MEMS gyro")
-    gyro_scale_error: float = param(0.003, ge=0.0, help="√s; rate-proportional gyro error (scale factor, "
-                                                        "misalignment): adds (this·|ω|)² to the noise density²")
-    bias_walk: float = param(3e-4, ge=0.0, help="rad/s/√s; gyro bias random walk")
-    bias_sigma: float = param(0.02, ge=0.0, help="rad/s; uncertainty of the bias at start (a calibrated gyro)")
-    bias_max: float = param(0.1, ge=0.0, help="rad/s; the bias estimate is clipped to ±this per axis")
-    acc_noise: float = param(0.003, gt=0.0, help="m/s²/√Hz; accelerometer noise density")
-    motion_acc: float = param(0.5, ge=0.0, help="m/s²; std of the linear acceleration of ordinary motion")
-    motion_tau: float = param(0.5, gt=0.0, help="s; correlation time of that linear acceleration")
-    motion_window: float = param(2.0, gt=0.0, help="s; time constant of the running estimate of the current "
-                                                    "linear-acceleration level, from |acc| - g")
-    rest_gyro: float = param(0.035, gt=0.0, help="rad/s; at rest the rate stays within this of its 0.5 s mean "
-                                                  "(and of zero, bias removed); 0.035 = 2 deg/s")
-    rest_acc: float = param(0.5, gt=0.0, help="m/s²; at rest the accelerometer stays within this of its 0.5 s mean")
-    rest_time: float = param(1.5, gt=0.0, help="s; that long within both before the gyro reading counts as the bias")
+    gyro_noise: float = param(0.003, unit="rad/s/√Hz", gt=0.0,
+                              help="effective gyro error density: white noise plus the bias instability and "
+                                   "vibration of a consumer MEMS gyro")
+    gyro_scale_error: float = param(0.003, unit="√s", ge=0.0,
+                                    help="rate-proportional gyro error (scale factor, misalignment): adds "
+                                         "(this·|ω|)² to the noise density²")
+    bias_walk: float = param(3e-4, unit="rad/s/√s", ge=0.0, help="gyro bias random walk")
+    bias_sigma: float = param(0.02, unit="rad/s", ge=0.0, help="uncertainty of the bias at start (a calibrated gyro)")
+    bias_max: float = param(0.1, unit="rad/s", ge=0.0, help="the bias estimate is clipped to ±this per axis")
+    acc_noise: float = param(0.003, unit="m/s²/√Hz", gt=0.0, help="accelerometer noise density")
+    motion_acc: float = param(0.5, unit="m/s²", ge=0.0, help="std of the linear acceleration of ordinary motion")
+    motion_tau: float = param(0.5, unit="s", gt=0.0, help="correlation time of that linear acceleration")
+    motion_window: float = param(2.0, unit="s", gt=0.0,
+                                 help="time constant of the running estimate of the current linear-acceleration "
+                                      "level, from |acc| - g")
+    rest_gyro: float = param(0.035, unit="rad/s", gt=0.0,
+                             help="at rest the rate stays within this of its 0.5 s mean (and of zero, bias removed); "
+                                  "0.035 = 2 deg/s")
+    rest_acc: float = param(0.5, unit="m/s²", gt=0.0,
+                            help="at rest the accelerometer stays within this of its 0.5 s mean")
+    rest_time: float = param(1.5, unit="s", gt=0.0,
+                             help="that long within both before the gyro reading counts as the bias")
     huber: float = param(3.0, gt=0.0, help="innovations beyond this many standard deviations are down-weighted")
-    init_sigma: float = param(10.0, gt=0.0, le=180.0, help="deg; tilt uncertainty of the initialising reading")
-    gyro_z_absent: bool = param(False, help="the gyro has no Z axis (a GYRO_Z_ABSENT stream): gz is ignored "
-                                            "and the unknown Z rate enters as noise")
-    unmeasured_rate_noise: float = param(3.0, gt=0.0, help="rad/s/√Hz; noise standing in for a rate that is not "
-                                                            "measured (the Z axis of a 2-axis gyro, a saturated gyro)")
+    init_sigma_deg: float = param(10.0, unit="deg", gt=0.0, le=180.0,
+                                  help="tilt uncertainty of the initialising reading")
+    gyro_z_absent: bool = param(False,
+                                help="the gyro has no Z axis (a GYRO_Z_ABSENT stream): gz is ignored and the unknown "
+                                     "Z rate enters as noise")
+    unmeasured_rate_noise: float = param(3.0, unit="rad/s/√Hz", gt=0.0,
+                                         help="noise standing in for a rate that is not measured (the Z axis of a "
+                                              "2-axis gyro, a saturated gyro)")
 
 
-# p indices
-_NG, _NSF, _NB, _SB, _BMAX, _NA, _SA, _TAU, _HUB, _S0, _ZABS, _NU, _WIN, _RG, _RA, _RT = range(16)
-_P = 6  # s[_P:_P+36] is the 6×6 covariance, row-major
-_M = _P + 36  # s[_M]: running mean of (|acc| - g)², m²/s⁴
-_GLP, _ALP, _REST = _M + 1, _M + 4, _M + 7  # rest detection: 0.5 s means of gyro and acc, time at rest (s)
-_SIZE = _REST + 1
+# x: up (3, unit, sensor frame) and gyro bias (3, rad/s); P its covariance; disturbance: running mean of
+# (|acc| - g)², m²/s⁴; the rest detector's 0.5 s means of gyro (rad/s) and acc (m/s²) and time at rest (s).
+STATE = driver.state_dtype(("x", 6), ("P", (6, 6)), ("disturbance", ()), ("gyro_mean", 3), ("acc_mean", 3),
+                           ("rest_time", ()))
 REST_TAU = 0.5  # s; the averaging time of the rest detector (a few tremor periods)
 
 
-@numba.njit(cache=True)
-def _fresh(s, p):
-    s[:] = 0.0
-    s[2] = 1.0
-    for k in range(3):
-        if k < 2 or p[_ZABS] == 0.0:
-            s[_P + (3 + k) * 6 + 3 + k] = p[_SB] * p[_SB]
-
-
-@numba.njit(cache=True)
-def _init(s, p, acc):
+@kernel
+def _init(s, p, gyro, acc):
     """u from the reading; the bias and its variance are the sensor's and stay; tilt covariance reset."""
     n = math.hypot(math.hypot(acc[0], acc[1]), acc[2])
-    u = s[0:3]
+    u = s.x[0:3]
     u[0], u[1], u[2] = acc[0] / n, acc[1] / n, acc[2] / n
-    P = s[_P:_P + 36].reshape(6, 6)
-    s0 = p[_S0] * p[_S0]
+    P = s.P
+    s0 = p.init_sigma * p.init_sigma
     for i in range(6):
         for j in range(6):
             if i < 3 or j < 3:
@@ -87,17 +83,17 @@ def _init(s, p, acc):
     for i in range(3):
         for j in range(3):
             P[i, j] = s0 * ((1.0 if i == j else 0.0) - u[i] * u[j])
-    s[_GLP:_GLP + 3] = 0.0
-    s[_ALP:_ALP + 3] = acc
-    s[_REST] = 0.0
+    s.gyro_mean[:] = 0.0
+    s.acc_mean[:] = acc
+    s.rest_time = 0.0
 
 
-@numba.njit(cache=True)
+@kernel
 def _predict(s, p, gyro, has_gyro, dt):
-    u = s[0:3]
-    b = s[3:6]
-    P = s[_P:_P + 36].reshape(6, 6)
-    zabs = p[_ZABS] != 0.0
+    u = s.x[0:3]
+    b = s.x[3:6]
+    P = s.P
+    zabs = p.gyro_z_absent != 0.0
     F = np.eye(6)
     Q = np.zeros((6, 6))
     if has_gyro:
@@ -133,17 +129,17 @@ def _predict(s, p, gyro, has_gyro, dt):
         if zabs:
             F[0, 5] = F[1, 5] = F[2, 5] = 0.0
         rate = math.sqrt(gyro[0] * gyro[0] + gyro[1] * gyro[1] + (0.0 if zabs else gyro[2] * gyro[2]))
-        q = (p[_NG] * p[_NG] + (p[_NSF] * rate) ** 2) * dt
+        q = (p.gyro_noise * p.gyro_noise + (p.gyro_scale_error * rate) ** 2) * dt
         for i in range(3):
             for j in range(3):
                 Q[i, j] = q * ((1.0 if i == j else 0.0) - u[i] * u[j])
-        qb = p[_NB] * p[_NB] * dt
+        qb = p.bias_walk * p.bias_walk * dt
         Q[3, 3] = Q[4, 4] = qb
         if not zabs:
             Q[5, 5] = qb
         if zabs:
             # The unmeasured Z rate turns u about the sensor's z: along c = u × e_z.
-            qz = p[_NU] * p[_NU] * dt
+            qz = p.unmeasured_rate_noise * p.unmeasured_rate_noise * dt
             cx, cy = u[1], -u[0]
             Q[0, 0] += qz * cx * cx
             Q[0, 1] += qz * cx * cy
@@ -151,7 +147,7 @@ def _predict(s, p, gyro, has_gyro, dt):
             Q[1, 1] += qz * cy * cy
     else:
         # No usable gyro: u stays, every rate is unknown.
-        qu = p[_NU] * p[_NU] * dt
+        qu = p.unmeasured_rate_noise * p.unmeasured_rate_noise * dt
         for i in range(3):
             for j in range(3):
                 Q[i, j] = qu * ((1.0 if i == j else 0.0) - u[i] * u[j])
@@ -170,7 +166,7 @@ def _predict(s, p, gyro, has_gyro, dt):
             P[i, j] = acc_ + Q[i, j]
 
 
-@numba.njit(cache=True)
+@kernel
 def _inv3(A, out):
     a, b, c = A[0, 0], A[0, 1], A[0, 2]
     d, e, f = A[1, 0], A[1, 1], A[1, 2]
@@ -181,20 +177,21 @@ def _inv3(A, out):
     out[2, 0], out[2, 1], out[2, 2] = (d * h - e * g) / det, (b * g - a * h) / det, (a * e - b * d) / det
 
 
-@numba.njit(cache=True)
+@kernel
 def _correct(s, p, acc, dt):
-    u = s[0:3]
-    P = s[_P:_P + 36].reshape(6, 6)
+    x = s.x
+    u = x[0:3]
+    P = s.P
     n = math.hypot(math.hypot(acc[0], acc[1]), acc[2])
     nu = np.array([acc[0] / n - u[0], acc[1] / n - u[1], acc[2] / n - u[2]])
     dev = n - G
     # The current disturbance level: only its vertical part changes |acc| to first order, a third of
     # its power for a disturbance of random direction, hence the factor 3.
-    k = min(dt / p[_WIN], 1.0)
-    s[_M] += k * (dev * dev - s[_M])
-    level = p[_SA] * p[_SA] + max(dev * dev, 3.0 * s[_M])
+    k = min(dt / p.motion_window, 1.0)
+    s.disturbance += k * (dev * dev - s.disturbance)
+    level = p.motion_acc * p.motion_acc + max(dev * dev, 3.0 * s.disturbance)
     # Per-sample variance of the direction: sensor noise plus coloured linear acceleration.
-    r = (p[_NA] * p[_NA] + level * 2.0 * p[_TAU]) / (dt * G * G)
+    r = (p.acc_noise * p.acc_noise + level * 2.0 * p.motion_tau) / (dt * G * G)
     S = np.empty((3, 3))
     Si = np.empty((3, 3))
     for _ in range(2):
@@ -207,15 +204,15 @@ def _correct(s, p, acc, dt):
             for j in range(3):
                 d2 += nu[i] * Si[i, j] * nu[j]
         d = math.sqrt(max(d2, 0.0))
-        if d <= p[_HUB]:
+        if d <= p.huber:
             break
-        r *= d / p[_HUB]  # Huber: beyond the threshold the innovation's influence stops growing
+        r *= d / p.huber  # Huber: beyond the threshold the innovation's influence stops growing
     K = np.empty((6, 3))
     for i in range(6):
         for j in range(3):
             K[i, j] = P[i, 0] * Si[0, j] + P[i, 1] * Si[1, j] + P[i, 2] * Si[2, j]
     for i in range(6):
-        s[i] += K[i, 0] * nu[0] + K[i, 1] * nu[1] + K[i, 2] * nu[2]
+        x[i] += K[i, 0] * nu[0] + K[i, 1] * nu[1] + K[i, 2] * nu[2]
     # Joseph form: P = (I - KH) P (I - KH)ᵀ + r·K Kᵀ, H = [I 0].
     A = np.eye(6)
     for i in range(6):
@@ -236,46 +233,48 @@ def _correct(s, p, acc, dt):
             P[i, j] = t
 
 
-@numba.njit(cache=True)
+@kernel
 def _rest(s, p, gyro, acc, dt):
     """At rest the true rate is zero: then every gyro reading measures the bias (white noise N²/dt)."""
     k = min(dt / REST_TAU, 1.0)
     dg = da = rate = 0.0
-    axes = 2 if p[_ZABS] != 0.0 else 3  # a missing z channel says nothing about rest
+    x, gm, am = s.x, s.gyro_mean, s.acc_mean
+    axes = 2 if p.gyro_z_absent != 0.0 else 3  # a missing z channel says nothing about rest
     for i in range(3):
-        s[_ALP + i] += k * (acc[i] - s[_ALP + i])
-        da += (acc[i] - s[_ALP + i]) ** 2
+        am[i] += k * (acc[i] - am[i])
+        da += (acc[i] - am[i]) ** 2
     for i in range(axes):
-        s[_GLP + i] += k * (gyro[i] - s[_GLP + i])
-        dg += (gyro[i] - s[_GLP + i]) ** 2
-        rate += (gyro[i] - s[3 + i]) ** 2
-    if dg < p[_RG] * p[_RG] and rate < p[_RG] * p[_RG] and da < p[_RA] * p[_RA]:
-        s[_REST] += dt
+        gm[i] += k * (gyro[i] - gm[i])
+        dg += (gyro[i] - gm[i]) ** 2
+        rate += (gyro[i] - x[3 + i]) ** 2
+    if dg < p.rest_gyro * p.rest_gyro and rate < p.rest_gyro * p.rest_gyro and da < p.rest_acc * p.rest_acc:
+        s.rest_time += dt
     else:
-        s[_REST] = 0.0
-    if s[_REST] < p[_RT]:
+        s.rest_time = 0.0
+    if s.rest_time < p.rest_time:
         return
-    P = s[_P:_P + 36].reshape(6, 6)
-    r = p[_NG] * p[_NG] / dt
+    P = s.P
+    r = p.gyro_noise * p.gyro_noise / dt
     for axis in range(axes):
         m = 3 + axis
         S = P[m, m] + r
         K = P[:, m] / S
-        nu = gyro[axis] - s[m]
+        nu = gyro[axis] - x[m]
         for i in range(6):
-            s[i] += K[i] * nu
+            x[i] += K[i] * nu
         for i in range(6):
             for j in range(6):
                 P[i, j] -= K[i] * K[j] * S
 
 
-@numba.njit(cache=True)
+@kernel
 def _project(s, p):
     """Back onto the sphere: u normalised, its covariance onto the tangent plane; symmetric P; bias clipped."""
-    u = s[0:3]
+    x = s.x
+    u = x[0:3]
     n = math.sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2])
     u[0], u[1], u[2] = u[0] / n, u[1] / n, u[2] / n
-    P = s[_P:_P + 36].reshape(6, 6)
+    P = s.P
     T = np.eye(6)
     for i in range(3):
         for j in range(3):
@@ -295,12 +294,12 @@ def _project(s, p):
             P[i, j] = t
             P[j, i] = t
     for k in range(3, 6):
-        s[k] = min(max(s[k], -p[_BMAX]), p[_BMAX])
-    if p[_ZABS] != 0.0:
-        s[5] = 0.0
+        x[k] = min(max(x[k], -p.bias_max), p.bias_max)
+    if p.gyro_z_absent != 0.0:
+        x[5] = 0.0
 
 
-@numba.njit(cache=True)
+@kernel
 def _step(s, p, gyro, acc, has_gyro, has_acc, dt):
     """One predict (with or without the gyro) and, with a trusted accelerometer, one robust update."""
     _predict(s, p, gyro, has_gyro, dt)
@@ -312,36 +311,20 @@ def _step(s, p, gyro, acc, has_gyro, has_acc, dt):
     return 0
 
 
-@numba.njit(cache=True)
-def _out(s, up, q, bias):
-    up[:] = s[0:3]
-    quat_from_up(s[0], s[1], s[2], q)
-    bias[:] = s[3:6]
+@kernel
+def _output(s, o):
+    o.up[:] = s.x[0:3]
+    quat_from_up(s.x[0], s.x[1], s.x[2], o.q)
+    o.bias[:] = s.x[3:6]
 
 
-@numba.njit(cache=True)
-def _run(s, p, action, gyro, acc, dt, acc_ok, gyro_ok, up, q, bias, step_flags):
-    """The batch loop: INIT/STEP samples move the state, the others republish it; returns numeric restarts."""
-    numeric = 0
-    before = np.empty(3)
-    for i in range(len(action)):
-        a = action[i]
-        if a == INIT:
-            _init(s, p, acc[i])
-        elif a == STEP:
-            before[:] = s[0:3]
-            step_flags[i] = _step(s, p, gyro[i], acc[i], gyro_ok[i], acc_ok[i], dt[i])
-            if not (is_unit(s[0:3]) and np.all(np.isfinite(s))):
-                numeric += 1
-                _fresh(s, p)
-                _init(s, p, before)
-                step_flags[i] |= INPUT_REJECTED
-        _out(s, up[i], q[i], bias[i])
-    return numeric
+@kernel
+def _loop(s, flat, fresh, p, inp, out, counts):
+    driver.loop(_init, _step, _output, s, flat, fresh, p, inp, out, counts, True)
 
 
 @register
-class Kalman(CompiledFilter):
+class Kalman(driver.KernelFilter):
     """An extended Kalman filter on the gravity direction and the gyro bias, robust to linear acceleration.
 
     Assumes linear accelerations average out over about motion_tau (bounded velocity), a gyro
@@ -353,19 +336,11 @@ class Kalman(CompiledFilter):
 
     name = "kalman"
     Params = KalmanParams
-    HAS_BIAS = True
-    STATE_SIZE = _SIZE
-    native_quaternion = False
-    _k_fresh, _k_init, _k_step, _k_out, _k_run = _fresh, _init, _step, _out, _run
+    STATE = STATE
+    has_bias = True
+    _loop = _loop
 
-    def _params(self) -> np.ndarray:
-        p = self.params
-        return np.array([p.gyro_noise, p.gyro_scale_error, p.bias_walk, p.bias_sigma, p.bias_max, p.acc_noise,
-                         p.motion_acc, p.motion_tau, p.huber, math.radians(p.init_sigma),
-                         1.0 if p.gyro_z_absent else 0.0, p.unmeasured_rate_noise, p.motion_window,
-                         p.rest_gyro, p.rest_acc, p.rest_time])
-
-    def _publish(self) -> None:
-        super()._publish()
-        if not np.all(np.isfinite(self._s)):
-            self._up_t = (math.nan,) * 3  # a broken covariance is a broken state: update()'s net catches it
+    def fresh(self, s) -> None:
+        s["x"][2] = 1.0  # up = z
+        axes = 2 if self.params.gyro_z_absent else 3
+        s["P"][range(3, 3 + axes), range(3, 3 + axes)] = self.params.bias_sigma * self.params.bias_sigma

@@ -3,40 +3,34 @@
 import math
 from dataclasses import dataclass
 
-import numba
-import numpy as np
-from imubus_contract.messages import INPUT_REJECTED
 
+from . import driver
 from .base import Params, param, register
-from .kernels import INIT, STEP, CompiledFilter, is_unit, normalise4, quat_from_up, rotate_body, up_from_quat
+from .geometry import kernel, normalise4, quat_from_up, rotate_body, up_from_quat
 
 
 @dataclass(frozen=True)
 class MadgwickParams(Params):
     """The Madgwick filter's single gain."""
 
-    beta: float = param(0.041, gt=0.0, le=10.0,
-                        help="rad/s; the rate at which the accelerometer pulls the attitude "
-                             "(Madgwick: sqrt(3/4)·gyro error; 0.041 for 2.7 deg/s)")
+    beta: float = param(0.041, unit="rad/s", gt=0.0, le=10.0,
+                        help="the rate at which the accelerometer pulls the attitude (Madgwick: sqrt(3/4)·gyro "
+                             "error; 0.041 for 2.7 deg/s)")
 
 
-@numba.njit(cache=True)
-def _fresh(s, p):
-    s[:] = 0.0
-    s[0] = 1.0
+STATE = driver.state_dtype(("q", 4))  # sensor-to-earth attitude
 
 
-@numba.njit(cache=True)
-def _init(s, p, acc):
+@kernel
+def _init(s, p, gyro, acc):
     n = math.hypot(math.hypot(acc[0], acc[1]), acc[2])
-    quat_from_up(acc[0] / n, acc[1] / n, acc[2] / n, s[0:4])
+    quat_from_up(acc[0] / n, acc[1] / n, acc[2] / n, s.q)
 
 
-@numba.njit(cache=True)
+@kernel
 def _step(s, p, gyro, acc, has_gyro, has_acc, dt):
-    """s = q (4); q ← q ⊗ exp(ω·dt/2), then a step of beta·dt down the normalised gradient of |v(q) - â|²."""
-    beta = p[0]
-    q = s[0:4]
+    """q ← q ⊗ exp(ω·dt/2), then a step of beta·dt down the normalised gradient of |v(q) - â|²."""
+    q = s.q
     if has_gyro:
         rotate_body(q, gyro[0], gyro[1], gyro[2], dt)
     if has_acc:
@@ -53,42 +47,25 @@ def _step(s, p, gyro, acc, has_gyro, has_acc, dt):
         gz = 2 * x * f0 + 2 * y * f1
         gn = math.sqrt(gw * gw + gx * gx + gy * gy + gz * gz)
         if gn > 0.0:
-            k = beta * dt / gn
+            k = p.beta * dt / gn
             normalise4(w - k * gw, x - k * gx, y - k * gy, z - k * gz, q)
     return 0
 
 
-@numba.njit(cache=True)
-def _out(s, up, q, bias):
-    q[:] = s[0:4]
-    up_from_quat(q, up)
-    bias[:] = 0.0
+@kernel
+def _output(s, o):
+    o.q[:] = s.q
+    up_from_quat(s.q, o.up)
+    o.bias[:] = 0.0
 
 
-@numba.njit(cache=True)
-def _run(s, p, action, gyro, acc, dt, acc_ok, gyro_ok, up, q, bias, step_flags):
-    """The batch loop: INIT/STEP samples move the state, the others republish it; returns numeric restarts."""
-    numeric = 0
-    before = np.empty(3)
-    for i in range(len(action)):
-        a = action[i]
-        if a == INIT:
-            _init(s, p, acc[i])
-        elif a == STEP:
-            _out(s, before, q[i], bias[i])
-            step_flags[i] = _step(s, p, gyro[i], acc[i], gyro_ok[i], acc_ok[i], dt[i])
-            _out(s, up[i], q[i], bias[i])
-            if not is_unit(up[i]):
-                numeric += 1
-                _fresh(s, p)
-                _init(s, p, before)
-                step_flags[i] |= INPUT_REJECTED
-        _out(s, up[i], q[i], bias[i])
-    return numeric
+@kernel
+def _loop(s, flat, fresh, p, inp, out, counts):
+    driver.loop(_init, _step, _output, s, flat, fresh, p, inp, out, counts, False)
 
 
 @register
-class Madgwick(CompiledFilter):
+class Madgwick(driver.KernelFilter):
     """Madgwick et al. (2011), 6D: gyro integration plus a fixed-rate gradient step towards the accelerometer.
 
     Assumes the accelerometer reads gravity on average and a gyro error below about beta/0.87
@@ -98,8 +75,8 @@ class Madgwick(CompiledFilter):
 
     name = "madgwick"
     Params = MadgwickParams
-    STATE_SIZE = 4
-    _k_fresh, _k_init, _k_step, _k_out, _k_run = _fresh, _init, _step, _out, _run
+    STATE = STATE
+    _loop = _loop
 
-    def _params(self) -> np.ndarray:
-        return np.array([self.params.beta])
+    def fresh(self, s) -> None:
+        s["q"] = (1.0, 0.0, 0.0, 0.0)

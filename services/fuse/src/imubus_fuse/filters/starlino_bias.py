@@ -13,12 +13,9 @@ counted: counted up to the bound, a start 90° off wound the bias 1.2 deg/s off,
 minutes to unlearn. On top of starlino_tau.
 """
 
-import math
 from dataclasses import dataclass
 
-from . import seed_kernels
 from .base import param, register
-from .starlino_dcm import cross
 from .starlino_tau import StarlinoTau, TauParams
 
 
@@ -28,10 +25,10 @@ class BiasParams(TauParams):
 
     # 20 s = 20·tau_acc: well damped (0.5·sqrt(20) = 2.2), and slow enough that a linear
     # acceleration of a second or two moves the bias by only a small fraction of its effect.
-    tau_bias: float = param(20.0, gt=0.0, help="s; time constant of the gyro-bias estimate")
+    tau_bias: float = param(20.0, unit="s", gt=0.0, help="time constant of the gyro-bias estimate")
     # Well above the residual of a start-up zero-rate measurement (a fraction of a deg/s) and the
     # offset of an uncalibrated MEMS gyro (a few deg/s), yet a bound on what a long disturbance can wind up.
-    bias_max_dps: float = param(5.0, ge=0.0, help="deg/s; the bias estimate is clamped to ± this on each axis")
+    bias_max_dps: float = param(5.0, unit="deg/s", ge=0.0, help="the bias estimate is clamped to ± this on each axis")
     # Off by default: a Z bias moves "up" only while the sensor is tilted, and on a board without
     # a Z gyro (the seed's, GYRO_Z_ABSENT) a real turn about Z would be learned as one.
     bias_z: bool = param(False, help="also learn the Z gyro's bias (observable only while the sensor is tilted)")
@@ -43,43 +40,5 @@ class StarlinoBias(StarlinoTau):
 
     name = "starlino_bias"
     Params = BiasParams
-
-    def reset(self) -> None:
-        super().reset()
-        self._gyro_bias = (0.0, 0.0, 0.0)  # rad/s
-
-    @property
-    def bias(self):
-        return self._gyro_bias
-
-    def _rate(self, gyro):
-        b = self._gyro_bias
-        return super()._rate((gyro[0] - b[0], gyro[1] - b[1], gyro[2] - b[2]))
-
-    def _corrected(self, r_gyro, rest, dt: float) -> None:
-        super()._corrected(r_gyro, rest, dt)
-        p = self.params
-        turn = cross(rest, r_gyro)  # the correction, as a rotation vector in the gyro's convention
-        lim = math.radians(p.bias_max_dps)
-        if math.hypot(*turn) > lim * dt:
-            # Faster than any bias believed in: a transient (a start far off, a disturbance),
-            # which would wind the integral up, so it is not counted.
-            return
-        b = [min(lim, max(-lim, self._gyro_bias[k] - turn[k] / p.tau_bias)) for k in range(3)]
-        if not p.bias_z:
-            b[2] = self._gyro_bias[2]
-        self._gyro_bias = tuple(b)
-
-    def _kernel_options(self) -> dict:
-        p = self.params
-        return {**super()._kernel_options(), "bias": True, "tau_bias": p.tau_bias,
-                "bias_max": math.radians(p.bias_max_dps), "bias_z": p.bias_z}
-
-    def _state(self):
-        s = super()._state()
-        s[seed_kernels.S_BIAS:seed_kernels.S_BIAS + 3] = self._gyro_bias
-        return s
-
-    def _load_state(self, s) -> None:
-        super()._load_state(s)
-        self._gyro_bias = tuple(s[seed_kernels.S_BIAS:seed_kernels.S_BIAS + 3].tolist())
+    FEATURES = {"learn_bias": 1.0}
+    has_bias = True

@@ -6,37 +6,34 @@ Here Rgyro is Rest(n-1) turned exactly by the body rotation over the step: an ea
 direction seen from the sensor obeys d(up)/dt = -ω × up, so over dt it turns by the rotation
 vector -ω·dt (Rodrigues' formula). The weighted mean with the accelerometer is the seed's.
 
-The family built on this class (starlino_tau, _adaptive, _bias, _plus) changes only the hooks
-_rate, _turned, _acc_trust, _acc_reading, _acc_weight and _corrected; run_batch runs the same steps compiled
-(seed_kernels.run).
+This file holds the step of the whole family (starlino_dcm, _tau, _adaptive, _bias, _plus): each
+member is this step with some of its features switched on by its parameters (FEATURES below);
+the features a member lacks take the values of NEUTRAL, which switch them off.
 """
 
 import math
 from dataclasses import dataclass
 
 import numpy as np
-from imubus_contract import frames
+from imubus_contract.units import STANDARD_GRAVITY
 
-from . import seed_kernels
-from .base import REASONS, UP, Filter, Params, normalize, param, register
+from . import driver
+from .base import Params, param, register
+from .geometry import kernel, norm3, normalise3, quat_from_up, rotate
 
+# The family's parameters record (SI): every member's Params fills the fields it has, NEUTRAL the rest.
+FAMILY = np.dtype([(name, "<f8") for name in (
+    "max_dt", "w_gyro", "tau_acc",  # a fixed weight, or (w_gyro NaN) a time constant, s
+    "adaptive", "norm_scale", "norm_reject", "tau_change", "jerk_scale", "jerk_reject",  # m/s², s, m/s³
+    "learn_bias", "tau_bias", "bias_max", "bias_z",  # s, rad/s
+    "mean_stages", "tau_mean")])  # s
+NEUTRAL = {"w_gyro": math.nan, "tau_acc": 1.0, "adaptive": 0.0, "norm_scale": math.inf, "norm_reject": math.inf,
+           "tau_change": 1.0, "jerk_scale": math.inf, "jerk_reject": math.inf, "learn_bias": 0.0,
+           "tau_bias": math.inf, "bias_max": 0.0, "bias_z": 0.0, "mean_stages": 0.0, "tau_mean": 1.0}
 
-def rotate(v, t):
-    """v turned by the rotation vector t (rad): v + a·(t × v) + b·t × (t × v), Rodrigues."""
-    theta2 = t[0] * t[0] + t[1] * t[1] + t[2] * t[2]
-    theta = math.sqrt(theta2)
-    if theta < seed_kernels.SMALL_ANGLE:
-        a, b = 1.0 - theta2 / 6.0, 0.5 - theta2 / 24.0  # sin θ/θ and (1 - cos θ)/θ², by their series
-    else:
-        a, b = math.sin(theta) / theta, (1.0 - math.cos(theta)) / theta2
-    c = cross(t, v)
-    d = cross(t, c)
-    return (v[0] + a * c[0] + b * d[0], v[1] + a * c[1] + b * d[1], v[2] + a * c[2] + b * d[2])
-
-
-def cross(a, b):
-    """a × b for 3-tuples."""
-    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+# up: Rest (unit, sensor frame); bias, rad/s; mean_acc: the accelerometer over the last tau_change
+# and mean1: over tau_mean (m/s², both turned with the gyro).
+STATE = driver.state_dtype(("up", 3), ("bias", 3), ("mean_acc", 3), ("mean1", 3))
 
 
 @dataclass(frozen=True)
@@ -46,117 +43,120 @@ class DcmParams(Params):
     w_gyro: float = param(10.0, ge=0.0, help="weight of the gyro estimate against the accelerometer (seed: 5..20)")
 
 
+@kernel
+def _init(s, p, gyro, acc):
+    n = norm3(acc[0], acc[1], acc[2])
+    s.up[0], s.up[1], s.up[2] = acc[0] / n, acc[1] / n, acc[2] / n
+    s.mean_acc[:] = acc
+    s.mean1[:] = acc
+
+
+@kernel
+def _acc_trust(s, p, acc, dt):
+    """How far to trust this reading (1 fully, 0 not at all) from how it looks; moves mean_acc on.
+
+    Two signs of linear acceleration: |acc| off 1 g, and the jerk not explained by rotation (the
+    reading's change from its mean over tau_change, which is turned with the gyro like Rest).
+    """
+    off = abs(norm3(acc[0], acc[1], acc[2]) - STANDARD_GRAVITY)
+    m = s.mean_acc
+    jerk = norm3(acc[0] - m[0], acc[1] - m[1], acc[2] - m[2]) / p.tau_change
+    alpha = -math.expm1(-dt / p.tau_change)
+    for k in range(3):
+        m[k] += alpha * (acc[k] - m[k])
+    if off > p.norm_reject or jerk > p.jerk_reject:
+        return 0.0
+    return 1.0 / (1.0 + (off / p.norm_scale) ** 2 + (jerk / p.jerk_scale) ** 2)
+
+
+@kernel
+def _step(s, p, gyro, acc, has_gyro, has_acc, dt):
+    """Rgyro = Rest(n-1) turned by -(ω - bias)·dt; Rest(n) = normalize(alpha·Racc + (1 - alpha)·Rgyro)."""
+    up, b = s.up, s.bias
+    stages = int(p.mean_stages)
+    if has_gyro:
+        # d(up)/dt = -ω × up: over dt, up turns by the rotation vector -(ω - bias)·dt.
+        tx, ty, tz = -(gyro[0] - b[0]) * dt, -(gyro[1] - b[1]) * dt, -(gyro[2] - b[2]) * dt
+        rotate(up, tx, ty, tz)
+        normalise3(up)
+        if p.adaptive != 0.0:
+            rotate(s.mean_acc, tx, ty, tz)
+        if stages >= 1:
+            rotate(s.mean1, tx, ty, tz)
+    if not has_acc:
+        return 0
+    trust = _acc_trust(s, p, acc, dt) if p.adaptive != 0.0 else 1.0
+    ax, ay, az = acc[0], acc[1], acc[2]
+    if stages >= 1:
+        # Racc from the mean specific force in the earth frame (the mean is turned with the gyro):
+        # a linear acceleration integrates to a bounded change of velocity, so its mean fades.
+        alpha = -math.expm1(-dt / p.tau_mean)
+        m1 = s.mean1
+        for k in range(3):
+            m1[k] += alpha * (acc[k] - m1[k])
+        if norm3(m1[0], m1[1], m1[2]) > 0.0:
+            ax, ay, az = m1[0], m1[1], m1[2]
+    if trust == 0.0:
+        return 0  # the reading is judged not to be gravity: the gyro alone
+    if math.isnan(p.w_gyro):
+        alpha = -math.expm1(-dt * trust / p.tau_acc)  # 1 - exp(-dt/tau): a time constant in seconds
+    else:
+        alpha = 1.0 / (1.0 + p.w_gyro)  # the seed's (Racc + w·Rgyro) / (1 + w)
+    gx, gy, gz = up[0], up[1], up[2]  # Rgyro
+    n = norm3(ax, ay, az)
+    ex, ey, ez = alpha * ax / n + (1.0 - alpha) * gx, alpha * ay / n + (1.0 - alpha) * gy, \
+        alpha * az / n + (1.0 - alpha) * gz
+    if norm3(ex, ey, ez) == 0.0:
+        ex, ey, ez = gx, gy, gz  # Racc exactly opposite Rgyro at alpha = 1/2: the mean has no direction
+    up[0], up[1], up[2] = ex, ey, ez
+    normalise3(up)
+    if p.learn_bias != 0.0 and has_gyro:
+        # The correction turned Rgyro onto Rest by the rotation vector Rest × Rgyro (small angle):
+        # a persistent correction is a gyro bias, integrated with the time constant tau_bias. A
+        # correction faster than the largest bias believed in is a transient, not counted.
+        lim = p.bias_max
+        kx, ky, kz = up[1] * gz - up[2] * gy, up[2] * gx - up[0] * gz, up[0] * gy - up[1] * gx
+        if norm3(kx, ky, kz) <= lim * dt:
+            b[0] = min(lim, max(-lim, b[0] - kx / p.tau_bias))
+            b[1] = min(lim, max(-lim, b[1] - ky / p.tau_bias))
+            if p.bias_z != 0.0:
+                b[2] = min(lim, max(-lim, b[2] - kz / p.tau_bias))
+    return 0
+
+
+@kernel
+def _output(s, o):
+    o.up[:] = s.up
+    quat_from_up(s.up[0], s.up[1], s.up[2], o.q)
+    o.bias[:] = s.bias
+
+
+@kernel
+def _loop(s, flat, fresh, p, inp, out, counts):
+    driver.loop(_init, _step, _output, s, flat, fresh, p, inp, out, counts, False)
+
+
+@kernel
+def _loop_with_bias(s, flat, fresh, p, inp, out, counts):
+    driver.loop(_init, _step, _output, s, flat, fresh, p, inp, out, counts, True)
+
+
 @register
-class StarlinoDcm(Filter):
+class StarlinoDcm(driver.KernelFilter):
     """Rest(n) = normalize((Racc + w·Rgyro) / (1 + w)), Rgyro = Rest(n-1) turned by -ω·dt."""
 
     name = "starlino_dcm"
     Params = DcmParams
+    STATE = STATE
+    FEATURES: dict = {}  # the family's switches this member turns on (see NEUTRAL)
+    _loop = _loop
 
-    def reset(self) -> None:
-        super().reset()
-        self._rest = UP
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        cls._loop = _loop_with_bias if cls.has_bias else _loop
 
-    @property
-    def up(self):
-        return self._rest
+    def fresh(self, s) -> None:
+        s["up"][2] = 1.0
 
-    def _initialise(self, gyro, acc) -> None:
-        self._rest = normalize(acc)
-
-    def _step(self, gyro, acc, dt: float) -> int:
-        return self._advance(self._rate(gyro), acc, dt)
-
-    def _step_without_gyro(self, acc, dt: float) -> int:
-        return self._advance(None, acc, dt)
-
-    def _advance(self, omega, acc, dt: float) -> int:
-        """Rgyro from the body rate omega (None: unknown, Rgyro = Rest(n-1)), then the weighted mean."""
-        r_gyro = self._rest
-        if omega is not None:
-            turn = (-omega[0] * dt, -omega[1] * dt, -omega[2] * dt)
-            r_gyro = normalize(rotate(self._rest, turn))
-            self._turned(turn)
-        if acc is None:
-            self._rest = r_gyro  # the gyro alone: the limit of an infinite weight
-            return 0
-        trust = self._acc_trust(acc, dt)
-        racc = normalize(self._acc_reading(acc, dt))
-        if trust == 0.0:
-            self._rest = r_gyro  # the reading is judged not to be gravity: the gyro alone
-            return 0
-        alpha = self._acc_weight(dt, trust)
-        # The seed's (Racc + w·Rgyro) / (1 + w), written with alpha = 1/(1 + w).
-        est = tuple(alpha * racc[k] + (1.0 - alpha) * r_gyro[k] for k in range(3))
-        if math.hypot(*est) == 0.0:
-            est = r_gyro  # Racc exactly opposite Rgyro at alpha = 1/2: the mean has no direction
-        self._rest = normalize(est)
-        if omega is not None:
-            self._corrected(r_gyro, self._rest, dt)
-        return 0
-
-    # -- hooks of the family ------------------------------------------------------------------------
-    def _rate(self, gyro):
-        """The body rate used to turn Rest, rad/s."""
-        return gyro
-
-    def _turned(self, turn) -> None:
-        """Earth-fixed directions seen from the sensor turned by the rotation vector turn (rad) this step."""
-
-    def _acc_trust(self, acc, dt: float) -> float:
-        """How far to trust this accelerometer reading: 1 fully, 0 not at all."""
-        return 1.0
-
-    def _acc_reading(self, acc, dt: float):
-        """The accelerometer vector whose direction is Racc."""
-        return acc
-
-    def _acc_weight(self, dt: float, trust: float) -> float:
-        """The accelerometer's share alpha = 1/(1 + wGyro) of the weighted mean this step."""
-        return 1.0 / (1.0 + self.params.w_gyro)
-
-    def _corrected(self, r_gyro, rest, dt: float) -> None:
-        """The accelerometer moved Rgyro to Rest this step (dt s long)."""
-
-    # -- compiled batch path ------------------------------------------------------------------------
-    def _kernel_options(self) -> dict:
-        """The features and their parameters, for seed_kernels.config."""
-        return {"max_dt": self.params.max_dt, "w_gyro": self.params.w_gyro}
-
-    def _state(self) -> np.ndarray:
-        """The filter's state as the kernel's state array."""
-        s = np.zeros(seed_kernels.STATE_SIZE)
-        s[seed_kernels.S_INIT] = self.initialised
-        s[seed_kernels.S_UP:seed_kernels.S_UP + 3] = self._rest
-        return s
-
-    def _load_state(self, s: np.ndarray) -> None:
-        """Take the state back from the kernel's state array."""
-        self.initialised = bool(s[seed_kernels.S_INIT])
-        self._rest = tuple(s[seed_kernels.S_UP:seed_kernels.S_UP + 3].tolist())
-
-    def run_batch(self, gyro, acc, dt, acc_trusted, gyro_trusted) -> dict:
-        """update() over n samples at compiled speed; dt[i] is the time since the previous sample, s.
-
-        dt[0] counts from the last sample accepted before this batch; the time of a rejected
-        sample is carried over to the next one, so every step sees the time since the last
-        accepted sample, as update() does. Returns up (n, 3), q (n, 4), flags (n,) u4, bias (n, 3) or None.
-        """
-        dt = np.ascontiguousarray(dt, dtype=np.float64).reshape(-1)
-        n = len(dt)
-        gyro = np.ascontiguousarray(gyro, dtype=np.float64).reshape(n, 3)
-        acc = np.ascontiguousarray(acc, dtype=np.float64).reshape(n, 3)
-        acc_trusted = np.ascontiguousarray(acc_trusted, dtype=np.bool_).reshape(n)
-        gyro_trusted = np.ascontiguousarray(gyro_trusted, dtype=np.bool_).reshape(n)
-        up, bias = np.empty((n, 3)), np.empty((n, 3))
-        flags = np.empty(n, dtype=np.uint32)
-        counts = np.zeros(len(REASONS), dtype=np.int64)
-        s = self._state()
-        seed_kernels.run(seed_kernels.config(**self._kernel_options()), s, gyro, acc, dt, acc_trusted,
-                         gyro_trusted, up, bias, flags, counts)
-        self._load_state(s)
-        for reason, count in zip(REASONS, counts.tolist()):
-            self.rejected[reason] += count
-        has_bias = self.bias is not None
-        return {"up": up, "q": frames.quat_from_up(up).reshape(n, 4), "flags": flags,
-                "bias": bias if has_bias else None}
+    def pack(self) -> np.ndarray:
+        return driver.pack(self.params, FAMILY, {**NEUTRAL, **self.FEATURES})

@@ -12,16 +12,12 @@ defaults), which attenuates a linear acceleration at f Hz by about 1/(2πf·tau)
 the sensor is being shaken.
 """
 
-import math
+
 from dataclasses import dataclass
 
-from . import seed_kernels
 from .base import param, register
-from .starlino_adaptive import AdaptiveParams, StarlinoAdaptive
+from .starlino_adaptive import AdaptiveParams
 from .starlino_bias import BiasParams, StarlinoBias
-from .starlino_dcm import rotate
-
-G = seed_kernels.STANDARD_GRAVITY
 
 
 @dataclass(frozen=True)
@@ -31,46 +27,20 @@ class PlusParams(BiasParams, AdaptiveParams):
     # tau_acc: a second covers a hand move's back-and-forth, yet a bias of 0.2 deg/s costs
     # only about 0.2·(tau_acc + tau_mean) = 0.4 deg before the bias learning removes it.
     # tau_mean = tau_acc: two equal poles, the fastest response that does not overshoot.
-    tau_mean: float = param(1.0, ge=0.0, help="s; window of the earth-frame accelerometer mean that gives Racc (0: the raw reading)")
+    tau_mean: float = param(1.0, unit="s", ge=0.0,
+                            help="window of the earth-frame accelerometer mean that gives Racc (0: the raw reading)")
 
 
 @register
-class StarlinoPlus(StarlinoBias, StarlinoAdaptive):
+class StarlinoPlus(StarlinoBias):
     """starlino_dcm + _tau + _adaptive + _bias, with Racc from the accelerometer's earth-frame mean."""
 
     name = "starlino_plus"
     Params = PlusParams
+    FEATURES = {"adaptive": 1.0, "learn_bias": 1.0, "mean_stages": 1.0}
 
-    def reset(self) -> None:
-        super().reset()
-        self._earth_acc = (0.0, 0.0, 1.0)  # g, sensor frame: the accelerometer over the last tau_mean
-
-    def _initialise(self, gyro, acc) -> None:
-        super()._initialise(gyro, acc)
-        self._earth_acc = (acc[0] / G, acc[1] / G, acc[2] / G)
-
-    def _turned(self, turn) -> None:
-        super()._turned(turn)
-        self._earth_acc = rotate(self._earth_acc, turn)
-
-    def _acc_reading(self, acc, dt: float):
-        tau = self.params.tau_mean
-        if tau == 0.0:
-            return acc
-        alpha = -math.expm1(-dt / tau)
-        m = self._earth_acc
-        self._earth_acc = tuple(m[k] + alpha * (acc[k] / G - m[k]) for k in range(3))
-        # An exactly cancelled mean has no direction: fall back on the reading itself.
-        return self._earth_acc if math.hypot(*self._earth_acc) > 0.0 else acc
-
-    def _kernel_options(self) -> dict:
-        return {**super()._kernel_options(), "tau_mean": self.params.tau_mean}
-
-    def _state(self):
-        s = super()._state()
-        s[seed_kernels.S_EARTH_ACC:seed_kernels.S_EARTH_ACC + 3] = self._earth_acc
-        return s
-
-    def _load_state(self, s) -> None:
-        super()._load_state(s)
-        self._earth_acc = tuple(s[seed_kernels.S_EARTH_ACC:seed_kernels.S_EARTH_ACC + 3].tolist())
+    def pack(self):
+        p = super().pack()
+        if self.params.tau_mean == 0.0:
+            p["mean_stages"] = 0.0  # no mean: Racc is the raw reading
+        return p

@@ -7,7 +7,6 @@ alpha = 1 - exp(-dt/tau), i.e. wGyro = (1 - alpha)/alpha = 1/expm1(dt/tau) (abou
 any rate; the gyro step is starlino_dcm's.
 """
 
-import math
 from dataclasses import dataclass
 
 from .base import Params, param, register
@@ -20,7 +19,7 @@ class TauParams(Params):
 
     # 1 s: the tilt error a gyro bias b leaves is about b·tau (0.2 deg/s -> 0.2 deg), and a linear
     # acceleration lasting well under a second (a hand move, a step, a bump) is averaged out.
-    tau_acc: float = param(1.0, gt=0.0, help="s; time constant with which the accelerometer corrects the tilt")
+    tau_acc: float = param(1.0, unit="s", gt=0.0, help="time constant with which the accelerometer corrects the tilt")
 
 
 @register
@@ -29,10 +28,3 @@ class StarlinoTau(StarlinoDcm):
 
     name = "starlino_tau"
     Params = TauParams
-
-    def _acc_weight(self, dt: float, trust: float) -> float:
-        # A reading trusted by a factor k < 1 corrects as if tau_acc were tau_acc/k.
-        return -math.expm1(-dt * trust / self.params.tau_acc)
-
-    def _kernel_options(self) -> dict:
-        return {"max_dt": self.params.max_dt, "tau_acc": self.params.tau_acc}

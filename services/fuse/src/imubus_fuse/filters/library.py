@@ -1,0 +1,74 @@
+"""Filters whose state lives in a library (vqf, imufusion), stepped from Python after the driver's guard."""
+
+import numpy as np
+from imubus_contract.messages import INPUT_REJECTED
+
+from . import driver
+from .base import IDENTITY, REASONS, UP, Batch, Filter, is_unit
+
+_NUMERIC = REASONS.index("numeric")
+_NO_BIAS = (0.0, 0.0, 0.0)
+
+
+class LibraryFilter(Filter):
+    """A filter stepped through a library: the driver decides (driver.decide), the library steps.
+
+    Subclasses implement _initialise(acc) (the attitude from one reading, m/s²; the library's other
+    state kept) and _step(gyro, acc, dt) -> flags (gyro rad/s or None when untrusted, acc m/s² or
+    None), keep the outputs in self._q, self._up and self._bias, and restart the library in reset().
+    The safety net restarts a filter whose up is no longer a unit vector from its last good up.
+    """
+
+    def reset(self) -> None:
+        super().reset()
+        self._initialised = False
+        self._q, self._up = IDENTITY, UP
+        self._bias = _NO_BIAS if self.has_bias else None
+
+    @property
+    def initialised(self) -> bool:
+        return self._initialised
+
+    @property
+    def up(self):
+        return self._up
+
+    @property
+    def quaternion(self):
+        return self._q
+
+    @property
+    def bias(self):
+        return self._bias
+
+    def run_batch(self, gyro, acc, dt, acc_trusted=None, gyro_trusted=None) -> Batch:
+        inp = driver.samples(gyro, acc, dt, acc_trusted, gyro_trusted)
+        n = len(inp)
+        action, dt_eff, flags = np.empty(n, dtype=np.int64), np.empty(n), np.empty(n, dtype=np.int64)
+        self._initialised = bool(driver.decide(inp, self._initialised, self.params.max_dt, self.has_bias,
+                                               self._counts, action, dt_eff, flags))
+        rows = np.empty((n, 10))  # q, up, bias
+        self._steps(inp, action, dt_eff, flags, rows, 0, n)
+        return Batch(up=rows[:, 4:7], q=rows[:, 0:4], bias=rows[:, 7:10] if self.has_bias else None,
+                     flags=flags.astype(np.uint32))
+
+    def _steps(self, inp, action, dt, flags, rows, lo: int, hi: int) -> None:
+        """Samples lo..hi-1 as the guard decided: initialise, step (through the safety net) or republish."""
+        gyro, acc = inp["gyro"][lo:hi].tolist(), inp["acc"][lo:hi].tolist()
+        g_ok, a_ok = inp["gyro_ok"][lo:hi].tolist(), inp["acc_ok"][lo:hi].tolist()
+        for k, a in enumerate(action[lo:hi].tolist()):
+            i = lo + k
+            if a == driver.INIT:
+                self._initialise(acc[k])
+            elif a == driver.STEP:
+                before = self._up
+                flags[i] |= self._step(gyro[k] if g_ok[k] else None, acc[k] if a_ok[k] else None, dt[i])
+                if not is_unit(self._up):
+                    # Never publish a broken state: a fresh library from the last good up, as if read.
+                    self._counts[_NUMERIC] += 1
+                    counts, initialised = self._counts, self._initialised
+                    self.reset()
+                    self._counts, self._initialised = counts, initialised
+                    self._initialise(before)
+                    flags[i] |= INPUT_REJECTED
+            rows[i] = self._q + self._up + (self._bias or _NO_BIAS)
