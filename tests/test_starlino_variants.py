@@ -224,6 +224,59 @@ def test_a_start_90_degrees_off_neither_winds_the_bias_up_nor_lingers(name):
     assert np.degrees(np.abs(off.bias[1:] - normal.bias)).max() < 0.4
 
 
+# -- starlino_plus: linear acceleration averaged out, the bias learnt while turning -----------------------
+def _rotation(axis, angle):
+    k = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K
+
+
+def turning(seconds=60.0, rate=200.0, bias_dps=(0.0, 0.0, 0.0), translation=0.0, seed=0):
+    """A sensor turning about a wandering axis (never at rest), optionally translated back and forth.
+
+    translation: peak linear acceleration, m/s², in the earth frame along three axes at 0.7..2.1 Hz.
+    Returns t, gyro (rad/s, + bias), acc (m/s²), true up.
+    """
+    rng = np.random.default_rng(seed)
+    n = int(seconds * rate)
+    t = np.arange(n) / rate
+    rates = np.column_stack([0.8 * np.sin(0.5 * t), 0.6 * np.cos(0.37 * t), 0.3 * np.sin(0.23 * t)])
+    to_earth = np.empty((n, 3, 3))
+    r = np.eye(3)
+    for i in range(n):
+        if i:
+            r = r @ _rotation(rates[i], np.linalg.norm(rates[i]) / rate)
+        to_earth[i] = r
+    up = to_earth[:, 2, :]  # R(q)ᵀ·z
+    lin = translation * np.column_stack([np.sin(2 * np.pi * 1.3 * t), 0.7 * np.sin(2 * np.pi * 0.7 * t + 1),
+                                         0.4 * np.sin(2 * np.pi * 2.1 * t)])
+    acc = G0 * up + np.einsum("nji,nj->ni", to_earth, lin) + rng.normal(0, 0.05, (n, 3))
+    gyro = rates + np.radians(bias_dps) + rng.normal(0, 0.002, (n, 3))
+    return t, gyro, acc, up
+
+
+def test_plus_averages_out_a_translation_while_turning():
+    # Up to 6 m/s² of back-and-forth translation: read raw, the accelerometer is up to 35° off.
+    t, gyro, acc, up = turning(translation=6.0)
+    after = t >= 10.0
+    figures = {name: rms(errors_deg(name, [], t, gyro, acc, up)[0][after])
+               for name in ("starlino_tau", "starlino_adaptive", "starlino_plus", "vqf")}
+    print("translation while turning, rms deg: " + ", ".join(f"{k} {v:.2f}" for k, v in figures.items()))
+    # measured: starlino_tau 4.39, starlino_adaptive 3.36, starlino_plus 0.19, vqf 0.37
+    assert figures["starlino_plus"] < min(0.3, figures["starlino_adaptive"] / 10, figures["vqf"])
+    _, res = errors_deg("starlino_plus", [], t, gyro, acc, up)
+    assert np.degrees(np.abs(res.bias)).max() < 0.05  # the acceleration was not taken for a bias
+
+
+def test_plus_learns_the_bias_while_turning():
+    # Never at rest: only the motion can teach the bias, in axes that keep turning.
+    bias = (0.5, -0.3, 0.2)
+    t, gyro, acc, up = turning(bias_dps=bias)
+    e, res = errors_deg("starlino_plus", [], t, gyro, acc, up)
+    np.testing.assert_allclose(np.degrees(res.bias[-1]), bias, atol=0.05)  # measured (0.47, -0.28, 0.18)
+    assert rms(e[t >= 40.0]) < 0.3
+
+
 # -- the BROAD trials ---------------------------------------------------------------------------------
 BROAD = Path(__file__).resolve().parents[2] / "shared" / "data" / "broad"
 FILES = ["02_undisturbed_slow_rotation_B.csv", "07_undisturbed_fast_rotation_B.csv",
@@ -235,7 +288,7 @@ BOUNDS = {
     "starlino_tau": (0.7, 2.3, 9.0, 3.0),  # 0.59 / 1.99 / 8.02 / 2.62
     "starlino_adaptive": (0.8, 2.3, 6.5, 2.8),  # 0.67 / 2.04 / 5.83 / 2.48
     "starlino_bias": (0.6, 2.3, 11.0, 2.9),  # 0.52 / 1.98 / 8.07 / 2.57
-    "starlino_plus": (0.86, 2.04, 0.94, 0.76),  # 0.48 / 1.25 / 0.70 / 0.52: within 2x of VQF
+    "starlino_plus": (0.45, 1.10, 0.60, 0.47),  # 0.41 / 1.03 / 0.55 / 0.43, within 1.2x of VQF
 }
 
 

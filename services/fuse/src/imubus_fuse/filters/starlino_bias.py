@@ -16,6 +16,7 @@ minutes to unlearn. On top of starlino_tau.
 from dataclasses import dataclass
 
 from .base import param, register
+from .starlino_dcm import BIAS_FROM_CORRECTION
 from .starlino_tau import StarlinoTau, TauParams
 
 
@@ -40,5 +41,5 @@ class StarlinoBias(StarlinoTau):
 
     name = "starlino_bias"
     Params = BiasParams
-    FEATURES = {"learn_bias": 1.0}
+    FEATURES = {"learn_bias": BIAS_FROM_CORRECTION}
     has_bias = True
