@@ -12,6 +12,7 @@ from imubus_fuse.filters.base import REASONS
 from imubus_fuse.filters.library import LibraryFilter
 
 ALGORITHMS = filters.names()
+LIVE = [n for n in ALGORITHMS if not filters.get(n).offline_only]  # update() one sample at a time
 G = 9.81
 NAN, INF = math.nan, math.inf
 LEVEL = (0.0, 0.0, G)
@@ -30,6 +31,12 @@ def _check_outputs(f):
     np.testing.assert_allclose(frames.up_from_quat(q), up, atol=1e-9)
 
 
+def test_an_offline_filter_refuses_one_sample_at_a_time():
+    for name in set(ALGORITHMS) - set(LIVE):
+        with pytest.raises(TypeError, match="offline-only"):
+            filters.create(name).update(STILL, LEVEL, 0.0)
+
+
 def test_registry_lists_every_module():
     assert "starlino" in ALGORITHMS
     for name in ALGORITHMS:
@@ -39,7 +46,7 @@ def test_registry_lists_every_module():
         filters.get("nope")
 
 
-@pytest.mark.parametrize("name", ALGORITHMS)
+@pytest.mark.parametrize("name", LIVE)
 def test_before_the_first_usable_accelerometer_sample_up_is_z(name):
     f = filters.create(name)
     assert f.up == (0.0, 0.0, 1.0) and np.allclose(f.quaternion, [1, 0, 0, 0])
@@ -75,7 +82,7 @@ HOSTILE = [
 ]
 
 
-@pytest.mark.parametrize("name", ALGORITHMS)
+@pytest.mark.parametrize("name", LIVE)
 def test_hostile_input_is_counted_and_never_breaks_the_output(name):
     f = filters.create(name)
     expected = dict.fromkeys(REASONS, 0)
@@ -124,7 +131,7 @@ def _random_stream(seed, n=1500):
     return gyro, acc, dt, trusted
 
 
-@pytest.mark.parametrize("name", ALGORITHMS)
+@pytest.mark.parametrize("name", LIVE)
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_random_input_keeps_unit_finite_outputs(name, seed):
     gyro, acc, dt, trusted = _random_stream(seed)
@@ -169,11 +176,14 @@ def test_static_convergence_from_a_wrong_start(name):
     up_true = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
     t, gyro, acc = _static(3000, up_true, start=[1.0, 0.0, 0.0])  # the first reading is 60° off
     res = attitude.run(filters.create(name), t, gyro, acc)
-    assert math.degrees(frames.angle_between(res.up[0], up_true)) > 50
+    if name in LIVE:
+        assert math.degrees(frames.angle_between(res.up[0], up_true)) > 50
+    else:  # a smoother's first estimate has already seen the readings after it
+        assert math.degrees(frames.angle_between(res.up[0], up_true)) < 45
     assert math.degrees(frames.angle_between(res.up[-1], up_true)) < 1.0
 
 
-@pytest.mark.parametrize("name", ALGORITHMS)
+@pytest.mark.parametrize("name", LIVE)
 def test_untrusted_accelerometer_follows_the_gyro(name):
     f = filters.create(name)
     for k in range(200):

@@ -119,3 +119,24 @@ def test_help_lists_the_parameters(capsys):
     for needle in ("--algorithm", "--param NAME=VALUE", "--input", "--output", "--list-algorithms",
                    "w_gyro=10.0", "rz_threshold=0.1", "average_rate=False", "max_dt=1.0"):
         assert needle in out
+
+
+def test_an_offline_only_algorithm_is_refused_live_and_run_on_a_file(tmp_path, capsys):
+    from imubus_fuse import cli
+
+    code, _, err = _cli(["--algorithm", "smoother", "--duration", "1"], capsys)
+    _one_line_error(code, err, "smoother: offline only", "imubus-fuse --input", "imubus eval")
+    # Live, 'all' means every algorithm that can run live; on a file the smoother is one of them.
+    live = cli.configure(cli.build_parser().parse_args(["--algorithm", "all"]))
+    assert "smoother" not in [f.name for f in live] and "inertial" in [f.name for f in live]
+    src, dst = _static_csv(tmp_path), str(tmp_path / "att.csv")
+    code, _, err = _cli(["--algorithm", "smoother", "--input", src, "--output", dst], capsys)
+    assert code == 0, err
+    att = csvio.read_columns(dst, ["rx", "ry", "rz"])
+    np.testing.assert_allclose(np.column_stack([att["rx"], att["ry"], att["rz"]]), np.tile(UP, (50, 1)), atol=1e-9)
+
+
+def test_imubus_up_refuses_an_offline_only_algorithm_before_starting_anything():
+    p = subprocess.run([sys.executable, "-m", "imubus", "up", "--algorithm", "inertial,smoother", "--duration", "1",
+                        "--viz", "none"], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and "smoother: offline only" in p.stderr and "started" not in p.stdout + p.stderr

@@ -11,6 +11,7 @@ from imubus_contract.messages import (ACC_IGNORED, ACC_SATURATED, GYRO_SATURATED
 from imubus_fuse import attitude, filters
 
 ALGORITHMS = filters.names()
+LIVE = [n for n in ALGORITHMS if not filters.get(n).offline_only]  # causal, one sample at a time
 G = 9.81
 RATE_HZ = 100.0
 SPIKE_RAD_S = math.radians(500.0)  # a gyro at the end stop of a ±500 deg/s range
@@ -63,7 +64,7 @@ def test_a_saturated_accelerometer_does_not_move_the_estimate(name):
     assert tilt_deg(trusted.up[event]).max() > 0.1
 
 
-@pytest.mark.parametrize("name", ALGORITHMS)
+@pytest.mark.parametrize("name", LIVE)
 def test_with_the_gyro_untrusted_the_accelerometer_alone_pulls_the_estimate(name):
     # Level estimate, then the accelerometer reads a tilt about x while the gyro is saturated about
     # y: the estimate moves towards the accelerometer in the plane of the two, never about y.
@@ -78,7 +79,7 @@ def test_with_the_gyro_untrusted_the_accelerometer_alone_pulls_the_estimate(name
     assert np.all(np.diff(to_acc) <= 0.05) and to_acc[0] < TILT_DEG and to_acc[-1] < 0.75 * TILT_DEG
 
 
-@pytest.mark.parametrize("name", ALGORITHMS)
+@pytest.mark.parametrize("name", LIVE)
 def test_both_untrusted_keep_the_state(name):
     f = filters.create(name)
     f.update((0.0, 0.0, 0.0), (0.0, 3.0, 4.0), 0.0)
@@ -88,7 +89,7 @@ def test_both_untrusted_keep_the_state(name):
     np.testing.assert_allclose(f.up, before, atol=1e-12)
 
 
-@pytest.mark.parametrize("name", ALGORITHMS)
+@pytest.mark.parametrize("name", LIVE)
 def test_a_saturated_gyro_on_the_first_sample_still_initialises(name):
     f = filters.create(name)
     flags = f.update((SPIKE_RAD_S, 0.0, 0.0), (0.0, G, 0.0), 0.0, gyro_trusted=False)

@@ -33,7 +33,8 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("fusion")
     g.add_argument("--algorithm", default=DEFAULT_ALGORITHM, metavar="NAME[,NAME...]",
                    help=f"fusion algorithm, a comma-separated list of them, or '{ALL}' "
-                        f"(available: {', '.join(filters.names())})")
+                        f"(available: {', '.join(filters.names())}; offline only, with --input: "
+                        f"{', '.join(offline_only()) or 'none'})")
     g.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="set an algorithm parameter (repeatable); with several algorithms write "
                         "ALG.NAME=VALUE; see the list below")
@@ -70,11 +71,16 @@ def _non_negative_int(text: str) -> int:
     return value
 
 
-def algorithm_names(text: str) -> list[str]:
-    """The names in an --algorithm value ('all' or a comma list); ValueError naming the valid ones."""
+def offline_only() -> list[str]:
+    """The algorithms that need a whole recording (imubus-fuse --input, imubus eval), not a live stream."""
+    return [n for n in filters.names() if filters.get(n).offline_only]
+
+
+def algorithm_names(text: str, offline: bool = False) -> list[str]:
+    """The names in an --algorithm value ('all': every one the mode can run); ValueError naming the valid ones."""
     available = filters.names()
     if text.strip() == ALL:
-        return available
+        return [n for n in available if offline or n not in offline_only()]
     names = [n.strip() for n in text.split(",") if n.strip()]
     unknown = [n for n in names if n not in available]
     if not names or unknown:
@@ -115,8 +121,14 @@ def configure(args: argparse.Namespace) -> list[filters.Filter]:
     """The filters the options describe; ValueError if the options do not go together."""
     if args.input is None and args.output is not None:
         raise ValueError("--output needs --input (live mode publishes on the bus)")
-    chosen = create_filters(algorithm_names(args.algorithm), args.param)
-    if args.input is not None:
+    offline = args.input is not None
+    chosen = create_filters(algorithm_names(args.algorithm, offline), args.param)
+    smoothing = [f.name for f in chosen if f.offline_only]
+    if smoothing and not offline:
+        raise ValueError(f"{', '.join(smoothing)}: offline only (it estimates each sample from the whole recording, "
+                         "before and after it, so it cannot run on a live stream); run it on a file with "
+                         "imubus-fuse --input CAL.csv --output ATT.csv, or compare it with imubus eval")
+    if offline:
         if args.output is None:
             raise ValueError("--input needs --output")
         if len(chosen) != 1:
