@@ -79,6 +79,8 @@ def test_sim_recording_tables_json_plots_and_tuning(sim_files, tmp_path, capsys)
     assert "| starlino tuned [w_gyro=2] |" in md and "Tuned on (train): sim2. Reported on (test): sim1" in md
     assert f"| starlino | {scores['motion']['rmse_deg']:.2f} |" in md
     assert "derived: true angular rate > 5 deg/s" in md
+    assert abs(data["recordings"][0]["time_offset"]["samples"]) < 0.05 and "Time offset (the IMU later" in md
+    assert scores["motion_offset"]["rmse_deg"] == pytest.approx(scores["motion"]["rmse_deg"], rel=0.02)
     best = min(scores["motion"]["rmse_deg"], data["results"]["sim1"]["starlino tuned [w_gyro=2]"]["motion"]["rmse_deg"])
     assert f"**{best:.2f}**" in stdout and "| algorithm | sim1 |" in stdout
     for name in ("error_sim1.png", "bars_sim1.png"):
@@ -180,3 +182,21 @@ def test_a_raw_recording_keeps_the_samples_flags(sim_files):
     np.testing.assert_array_equal(res.up, explicit.up)
     t, gyro, acc, flags, _ = metrics.wrong_start(rec)
     assert len(flags) == rec.samples + 1 and flags[0] == GYRO_Z_ABSENT
+
+
+def test_the_time_offset_is_found_and_scored_without(sim_files):
+    from imubus.evaluate import timing
+
+    rec = loaders.load(sim_files[0])
+    assert abs(timing.estimate(rec).samples) < 0.05  # the simulator's truth is exact and on time
+    # The reference 7 samples (35 ms) late against the IMU: as if the IMU were 7 samples early.
+    late = loaders.Recording(**{**rec.__dict__, "q_true": np.vstack([np.full((7, 4), np.nan), rec.q_true[:-7]])})
+    off = timing.estimate(late)
+    assert off.samples == pytest.approx(-7.0, abs=0.05) and off.seconds == pytest.approx(-0.035, abs=2.5e-4)
+    spec = metrics.Spec("inertial", "inertial")
+    on_time, _ = metrics.evaluate(spec, rec, timing.shifted_up(rec, 0.0))
+    scores, _ = metrics.evaluate(spec, late, timing.shifted_up(late, off.seconds))
+    # Scored as recorded, the 35 ms cost degrees during the rolls; with the offset removed the filter's own error is back.
+    assert scores["motion"]["rmse_deg"] > 5 * on_time["motion"]["rmse_deg"]
+    assert scores["motion_offset"]["rmse_deg"] == pytest.approx(on_time["motion"]["rmse_deg"], rel=0.05)
+    assert on_time["motion_offset"]["rmse_deg"] == pytest.approx(on_time["motion"]["rmse_deg"], rel=1e-9)

@@ -17,7 +17,9 @@ def add_parser(commands) -> None:
         "eval", help="score fusion algorithms against the ground truth of recordings",
         description="Run recordings with ground truth through fusion algorithms and report the inclination "
                     "error (RMSE, p95, max; during motion and overall), the convergence time from a start "
-                    "90° off, the gyro-bias error where the true bias is known, and the speed. Recordings: "
+                    "90° off, the gyro-bias error where the true bias is known, and the speed; each recording's "
+                    "time offset between the IMU and its reference (from the gyro and the reference's angular "
+                    "rate) is estimated, reported, and the motion figures given again with it removed. Recordings: "
                     "CSV files t,ax,ay,az,gx,gy,gz,qw,qx,qy,qz[,moving] (s, m/s², rad/s; the BROAD layout), "
                     "or raw simulator recordings (imubus-acquire --source sim --record-csv FILE), calibrated "
                     "here with the calibrate package. Writes results.md, results.json and PNG plots to --out "
@@ -100,7 +102,7 @@ def _unique_names(paths: list[str]) -> list[str]:
 def run(args: argparse.Namespace) -> int:
     """Evaluate, write the outputs, print the summary; 0 on success, 2 on bad input."""
     stopping.release()  # offline: Ctrl-C interrupts
-    from . import loaders, metrics, plots, report, tune
+    from . import loaders, metrics, plots, report, timing, tune
 
     def fail(message: str) -> int:
         print(f"imubus eval: error: {message}", file=sys.stderr)
@@ -138,14 +140,18 @@ def run(args: argparse.Namespace) -> int:
         specs.append(metrics.Spec(f"{algorithm} tuned [{' '.join(t.best)}]", algorithm, kept + t.best, tuned=True))
         _progress(f"tuned {algorithm}: {' '.join(t.best)} ({report.split_text(t.train, [r.name for r in recordings if r.name not in t.train])})")
 
-    results, plot_files = {}, {}
+    results, plot_files, offsets = {}, {}, {}
     total, done = len(recordings) * len(specs), 0
     for rec in recordings:
         results[rec.name], errors = {}, {}
+        offsets[rec.name] = off = timing.estimate(rec)
+        _progress(f"{rec.name}: time offset " + ("n/a (too little rotation with truth)" if off is None else
+                  f"{1e3 * off.seconds:+.2f} ms ({off.samples:+.2f} samples, correlation {off.correlation:.4f})"))
+        shifted = None if off is None else timing.shifted_up(rec, off.seconds)
         for spec in specs:
             done += 1
             try:
-                scores, err = metrics.evaluate(spec, rec)
+                scores, err = metrics.evaluate(spec, rec, shifted)
             except Exception as e:  # one broken algorithm must not end the evaluation of the others
                 results[rec.name][spec.label] = {"error": f"{type(e).__name__}: {e}"}
                 _progress(f"[{done}/{total}] {rec.name} {spec.label}: failed: {type(e).__name__}: {e}")
@@ -163,20 +169,25 @@ def run(args: argparse.Namespace) -> int:
         plot_files[rec.name] = files
 
     command = "imubus " + " ".join(shlex.quote(a) for a in getattr(args, "argv", ["eval"]))
-    described = [r.describe() for r in recordings]
+    described = [{**r.describe(), "time_offset": None if offsets[r.name] is None else offsets[r.name].as_dict()}
+                 for r in recordings]
     md, js = report.write(out, described, specs, results, tunings, plot_files, command)
-    summary = report.summary_table(specs, [r.name for r in recordings], results, {n for t in tunings for n in t.train})
+    train = {n for t in tunings for n in t.train}
+    summary = report.summary_table(specs, [r.name for r in recordings], results, train)
+    timed = report.offset_section(specs, described, results, train)
     if args.doc:
         from . import doc
 
         try:
-            doc.write(Path(args.doc), summary, out, tunings, [r.name for r in recordings])
+            doc.write(Path(args.doc), summary, out, tunings, [r.name for r in recordings], timed)
         except OSError as e:
             return fail(f"{args.doc}: cannot write: {e.strerror or e}")
         _progress(f"wrote {args.doc}")
     _progress(f"wrote {md}, {js} and {2 * len(recordings)} plots in {out}")
     print("RMSE during motion (°), best per recording in bold:")
     print(summary)
+    if timed:
+        print("\n".join(timed).rstrip())
     for t in tunings:
         print(report.split_text(t.train, [r.name for r in recordings if r.name not in t.train]))
     return 0

@@ -27,6 +27,11 @@ DEFINITIONS = {
     "bias_error_dps": ("mean |estimated − true gyro bias| over the second half of the recording, deg/s; "
                        "null where the filter has no estimate or the true bias is not known"),
     "samples_per_s": "samples fused per second of wall time through the batch path (attitude.Runner)",
+    "time offset": ("how much later the IMU sees the motion than its reference: the shift of the reference's "
+                    "angular rate (from consecutive truth quaternions) that best matches the gyro, to a tenth of "
+                    "a sample; no filter can remove it"),
+    "motion_offset": ("the motion figures again, against the reference shifted by the recording's time offset: "
+                      "what is left is the filter's own error"),
 }
 
 
@@ -114,8 +119,11 @@ def bias_error_dps(res: attitude.Result, rec: Recording) -> float | None:
     return float(np.degrees(np.mean(np.linalg.norm(res.bias[has] - rec.bias_true[has], axis=1))))
 
 
-def evaluate(spec: Spec, rec: Recording) -> tuple[dict, np.ndarray]:
-    """Every score of spec on rec, and its inclination error over time (deg, NaN without truth)."""
+def evaluate(spec: Spec, rec: Recording, shifted_up: np.ndarray | None = None) -> tuple[dict, np.ndarray]:
+    """Every score of spec on rec, and its inclination error over time (deg, NaN without truth).
+
+    shifted_up (n, 3): the true up at the IMU's time (timing.shifted_up), scored as motion_offset.
+    """
     run(spec, rec, rec.t[:WARMUP_SAMPLES], rec.gyro[:WARMUP_SAMPLES], rec.acc[:WARMUP_SAMPLES],
         None if rec.flags is None else rec.flags[:WARMUP_SAMPLES])
     start = time.perf_counter()
@@ -129,6 +137,8 @@ def evaluate(spec: Spec, rec: Recording) -> tuple[dict, np.ndarray]:
     deviation = np.degrees(frames.angle_between(res_w.up[1:], res.up))
     scores = {
         "motion": summary(err, rec.moving & truth),
+        "motion_offset": None if shifted_up is None else summary(
+            np.degrees(frames.angle_between(res.up, shifted_up)), rec.moving & truth),
         "overall": summary(err, truth),
         "convergence_s": convergence_s(rec.t, deviation),
         "start_offset_deg": offset,

@@ -7,7 +7,8 @@ from pathlib import Path
 from . import metrics
 
 COLUMNS = [  # (header, path into the scores dict, digits)
-    ("RMSE motion °", ("motion", "rmse_deg"), 2), ("p95 motion °", ("motion", "p95_deg"), 2),
+    ("RMSE motion °", ("motion", "rmse_deg"), 2), ("RMSE motion, offset removed °", ("motion_offset", "rmse_deg"), 2),
+    ("p95 motion °", ("motion", "p95_deg"), 2),
     ("max motion °", ("motion", "max_deg"), 1), ("RMSE overall °", ("overall", "rmse_deg"), 2),
     ("p95 overall °", ("overall", "p95_deg"), 2), ("max overall °", ("overall", "max_deg"), 1),
     ("convergence s", ("convergence_s",), 2), ("bias error °/s", ("bias_error_dps",), 3),
@@ -46,7 +47,7 @@ def recording_table(specs: list[metrics.Spec], results: dict) -> str:
             continue
         cells = [fmt(value(scores, path), digits) for _, path, digits in COLUMNS]
         if value(scores, ("convergence_s",)) is None and "convergence_s" in scores:
-            cells[6] = "never"
+            cells[[c[1] for c in COLUMNS].index(("convergence_s",))] = "never"
         lines.append(_row([spec.label] + cells))
     return "\n".join(lines)
 
@@ -55,24 +56,45 @@ def column_title(name: str, train: set[str]) -> str:
     return f"{name} (train)" if name in train else name
 
 
-def summary_table(specs: list[metrics.Spec], recordings: list[str], results: dict, train: set[str] = frozenset()) -> str:
-    """RMSE during motion: algorithms as rows, recordings as columns, the best of each column in bold."""
+def summary_table(specs: list[metrics.Spec], recordings: list[str], results: dict, train: set[str] = frozenset(),
+                  part: str = "motion") -> str:
+    """RMSE during motion (part: "motion", or "motion_offset" against the time-shifted reference):
+    algorithms as rows, recordings as columns, the best of each column in bold."""
     lines = [_row(["algorithm"] + [column_title(r, train) for r in recordings]),
              _row(["---"] + ["---:"] * len(recordings))]
     best = {}
     for r in recordings:
-        vals = [value(results[r].get(s.label, {}), ("motion", "rmse_deg")) for s in specs]
+        vals = [value(results[r].get(s.label, {}), (part, "rmse_deg")) for s in specs]
         vals = [v for v in vals if v is not None]
         best[r] = min(vals) if vals else None
     for spec in specs:
         cells = []
         for r in recordings:
-            v = value(results[r].get(spec.label, {}), ("motion", "rmse_deg"))
+            v = value(results[r].get(spec.label, {}), (part, "rmse_deg"))
             text = fmt(v)
             # Bold what rounds to the best figure: equal-looking numbers get equal treatment.
             cells.append(f"**{text}**" if v is not None and fmt(v) == fmt(best[r]) else text)
         lines.append(_row([spec.label] + cells))
     return "\n".join(lines)
+
+
+def offsets_text(recordings: list[dict]) -> str:
+    """One line: each recording's estimated time offset between the IMU and its reference."""
+    parts = []
+    for rec in recordings:
+        off = rec.get("time_offset")
+        shown = "n/a" if off is None else f"{off['ms']:+.2f} ms ({off['samples']:+.2f} samples)"
+        parts.append(f"{rec['name']} {shown}")
+    return "Time offset (the IMU later than its reference by): " + ", ".join(parts) + "."
+
+
+def offset_section(specs: list[metrics.Spec], recordings: list[dict], results: dict, train: set[str]) -> list[str]:
+    """The time offsets and the summary scored against the reference shifted by them (Markdown lines)."""
+    if not any(rec.get("time_offset") for rec in recordings):
+        return []
+    return [offsets_text(recordings), "",
+            "RMSE during motion (°) against the reference shifted by that offset, best of each recording in bold:",
+            "", summary_table(specs, [r["name"] for r in recordings], results, train, "motion_offset"), ""]
 
 
 def split_text(train: list[str], test: list[str]) -> str:
@@ -90,6 +112,9 @@ def markdown(recordings: list[dict], specs: list[metrics.Spec], results: dict, t
            "Inclination error: the angle between the estimated and the true up direction, degrees.", "",
            "## Summary: RMSE during motion (°), best of each recording in bold", "",
            summary_table(specs, names, results, train), ""]
+    timing = offset_section(specs, recordings, results, train)
+    if timing:
+        out += ["## Timing", ""] + timing
     for t in tunings:
         out += [f"### Tuning {t.algorithm}", "", split_text(t.train, [n for n in names if n not in t.train]), "",
                 _row(["candidate", "mean RMSE motion ° (train)"]), _row(["---", "---:"])]
