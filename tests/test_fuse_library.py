@@ -1,19 +1,16 @@
-"""The library filters (vqf, fusion) and our mahony/madgwick: frame conventions, units, bias, BROAD figures."""
+"""The library filters (vqf, fusion) and our mahony/madgwick: frame conventions, units, bias."""
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from imubus_contract import csvio, frames
+from imubus_contract import frames
 from imubus_contract.messages import HAS_BIAS
 from imubus_fuse import attitude, filters
 
 G = 9.81
-BROAD = Path(__file__).resolve().parents[2] / "shared" / "data" / "broad"
 FILTERS = ["vqf", "fusion", "mahony", "madgwick"]
-COLUMNS = ["t", "ax", "ay", "az", "gx", "gy", "gz", "qw", "qx", "qy", "qz", "moving"]
 
 
 def _static(up, n=3000, bias=(0.0, 0.0, 0.0), rate=100.0, seed=0):
@@ -111,26 +108,3 @@ def test_fusion_rejects_a_disagreeing_accelerometer_then_recovers():
     tilt = np.degrees(frames.angle_between(res.up, [0.0, 0.0, 1.0]))
     assert tilt[250] < 1.0  # rejected: the attitude holds
     assert abs(tilt[-1] - math.degrees(0.5)) < 1.0  # after the timeout the accelerometer wins
-
-
-def broad_rmse(path: Path, name: str, params=()) -> float:
-    """Inclination RMSE (deg) during the `moving` rows of a BROAD trial."""
-    d = csvio.read_columns(path, COLUMNS)
-    res = attitude.run(filters.create(name, list(params)), np.round(d["t"] * 1e9).astype(np.int64),
-                       np.column_stack([d["gx"], d["gy"], d["gz"]]), np.column_stack([d["ax"], d["ay"], d["az"]]))
-    q = np.column_stack([d["qw"], d["qx"], d["qy"], d["qz"]])
-    scored = (d["moving"] == 1) & np.all(np.isfinite(q), axis=1)
-    err = frames.angle_between(res.up[scored], frames.up_from_quat(q[scored]))
-    return float(np.degrees(np.sqrt(np.mean(err ** 2))))
-
-
-VQF_PUBLISHED = {"02_undisturbed_slow_rotation_B.csv": 0.43, "07_undisturbed_fast_rotation_B.csv": 1.02,
-                 "15_undisturbed_fast_translation_A.csv": 0.47, "25_disturbed_tapping_B.csv": 0.38}
-
-
-@pytest.mark.parametrize("trial", sorted(VQF_PUBLISHED))
-def test_vqf_reproduces_the_published_broad_figures(trial):
-    path = BROAD / trial
-    if not path.exists():
-        pytest.skip(f"{path} is not available")
-    assert broad_rmse(path, "vqf") == pytest.approx(VQF_PUBLISHED[trial], abs=0.02)

@@ -1,16 +1,13 @@
-"""The almost-inertial low-pass filter: bias in motion, the warm-up, the 2-axis gyro, simulator and BROAD figures."""
+"""The almost-inertial low-pass filter: bias in motion, the warm-up, the 2-axis gyro, the simulator."""
 
 import math
-from pathlib import Path
 
 import numpy as np
-import pytest
 
 from imubus_contract import frames
 from imubus_fuse import attitude, filters
 
 G = 9.81
-BROAD = Path(__file__).resolve().parents[2] / "shared" / "data" / "broad"
 
 
 def _rot(axis, angle):
@@ -107,18 +104,3 @@ def test_simulator_recording_beats_the_faithful_filter_and_vqf(tmp_path):
 
     ours, seed, vqf = rmse("inertial"), rmse("starlino"), rmse("vqf")
     assert ours < 0.4 and ours < seed / 5 and ours < 0.8 * vqf, (ours, seed, vqf)
-
-
-# RMSE (deg) during motion measured with the defaults (VQF: 0.43 / 1.02 / 0.47 / 0.38); the bound
-# leaves room for numeric noise only.
-MEASURED = {"02_undisturbed_slow_rotation_B.csv": 0.422, "07_undisturbed_fast_rotation_B.csv": 1.027,
-            "15_undisturbed_fast_translation_A.csv": 0.469, "25_disturbed_tapping_B.csv": 0.388}
-
-
-@pytest.mark.parametrize("trial", sorted(MEASURED))
-def test_broad_inclination_rmse(trial):
-    path = BROAD / trial
-    if not path.exists():
-        pytest.skip(f"{path} is not available")
-    from test_fuse_library import broad_rmse
-    assert broad_rmse(path, "inertial") < MEASURED[trial] + 0.01

@@ -1,17 +1,14 @@
-"""The gravity Kalman filter: bias at rest, robustness to linear acceleration, the 2-axis gyro, BROAD figures."""
+"""The gravity Kalman filter: bias at rest, robustness to linear acceleration, the 2-axis gyro."""
 
 import math
-from pathlib import Path
 
 import numpy as np
-import pytest
 
 from imubus_contract import frames
 from imubus_contract.messages import HAS_BIAS
 from imubus_fuse import attitude, filters
 
 G = 9.81
-BROAD = Path(__file__).resolve().parents[2] / "shared" / "data" / "broad"
 
 
 def _rot(axis, angle):
@@ -108,17 +105,3 @@ def test_gyro_z_absent_keeps_the_z_bias_at_zero_and_ignores_gz():
     res = attitude.run(filters.create("kalman", ["gyro_z_absent=true"]), t, gyro, acc)
     assert np.all(res.bias[:, 2] == 0.0)
     assert _err_deg(res, up)[500:].max() < 3.0
-
-
-# RMSE (deg) during motion measured with the defaults; the bound leaves room for numeric noise only.
-MEASURED = {"02_undisturbed_slow_rotation_B.csv": 0.56, "07_undisturbed_fast_rotation_B.csv": 1.23,
-            "15_undisturbed_fast_translation_A.csv": 0.83, "25_disturbed_tapping_B.csv": 0.55}
-
-
-@pytest.mark.parametrize("trial", sorted(MEASURED))
-def test_broad_inclination_rmse(trial):
-    path = BROAD / trial
-    if not path.exists():
-        pytest.skip(f"{path} is not available")
-    from test_fuse_library import broad_rmse
-    assert broad_rmse(path, "kalman") < MEASURED[trial] + 0.03

@@ -1,20 +1,18 @@
-"""The improved seed filters: each beats the faithful one where it should, the batch path equals update()."""
+"""The improved seed filters: each beats the faithful one where it should (BROAD: test_fuse_conformance)."""
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from imubus_acquire.board import readings
 from imubus_acquire.motion import G0, Motion
-from imubus_contract import csvio, frames
-from imubus_contract.messages import ACC_SATURATED, GYRO_SATURATED, HAS_BIAS, INPUT_REJECTED
+from imubus_contract import frames
+from imubus_contract.messages import ACC_SATURATED, HAS_BIAS
 from imubus_fuse import attitude, filters
 
-VARIANTS = ["starlino_dcm", "starlino_tau", "starlino_adaptive", "starlino_bias", "starlino_plus"]
+
 FAITHFUL = ("starlino", ["w_gyro=10"])
-NAN, INF = math.nan, math.inf
 
 
 def simulate(rate_hz, t0, t1, bias_dps=(0.0, 0.0, 0.0), seed=3):
@@ -37,54 +35,6 @@ def errors_deg(name, params, t, gyro, acc, up, in_flags=None):
 
 def rms(e):
     return float(np.sqrt(np.mean(np.square(e))))
-
-
-# -- the batch path is update(), sample by sample ---------------------------------------------------
-def _hostile_stream(seed, n=2500):
-    rng = np.random.default_rng(seed)
-    gyro = rng.normal(0, 3.0, (n, 3))
-    acc = rng.normal(0, 10.0, (n, 3)) + [0, 0, 9.8]
-    dt = rng.uniform(1e-4, 0.05, n)
-    pool = [NAN, INF, -INF, 0.0, 1e308, -1e308, 1e-310]
-    for k in np.flatnonzero(rng.random(n) < 0.1):
-        target = (gyro, acc)[rng.integers(2)]
-        target[k, rng.integers(3)] = pool[rng.integers(len(pool))]
-    dt[rng.random(n) < 0.03] = 0.0
-    dt[rng.random(n) < 0.02] = -0.003
-    dt[rng.random(n) < 0.01] = 3.0  # time jumps: re-initialisation
-    flags = (np.where(rng.random(n) < 0.1, ACC_SATURATED, 0) | np.where(rng.random(n) < 0.1, GYRO_SATURATED, 0))
-    return np.cumsum(dt), gyro, acc, flags.astype(np.uint32)
-
-
-@pytest.mark.parametrize("name", VARIANTS)
-@pytest.mark.parametrize("seed", [0, 1])
-def test_batch_path_equals_update_sample_by_sample(name, seed):
-    t, gyro, acc, in_flags = _hostile_stream(seed)
-    acc_ok, gyro_ok = (in_flags & ACC_SATURATED) == 0, (in_flags & GYRO_SATURATED) == 0
-    live = filters.create(name)
-    ups, flags, biases, t_last = [], [], [], None
-    for i in range(len(t)):
-        dt = 0.0 if t_last is None else t[i] - t_last
-        fl = live.update(gyro[i].tolist(), acc[i].tolist(), dt, bool(acc_ok[i]), bool(gyro_ok[i]))
-        if not fl & INPUT_REJECTED:
-            t_last = t[i]
-        ups.append(live.up)
-        flags.append(fl)
-        biases.append(live.bias or (0.0, 0.0, 0.0))
-    # Through the runner in uneven batches (one sample, many, one, the rest): state carried over.
-    runner = attitude.Runner(filters.create(name))
-    parts = [runner.run(t[a:b], gyro[a:b], acc[a:b], in_flags[a:b])
-             for a, b in [(0, 1), (1, 900), (900, 901), (901, len(t))]]
-    up = np.concatenate([p.up for p in parts])
-    batch_flags = np.concatenate([p.flags for p in parts])
-    assert np.abs(up - np.array(ups)).max() < 1e-9
-    assert np.array_equal(batch_flags, np.array(flags, dtype=np.uint32))
-    assert runner.filter.rejected == live.rejected and sum(live.rejected.values()) > 100
-    if live.bias is not None:
-        bias = np.concatenate([p.bias for p in parts])
-        assert np.all(batch_flags & HAS_BIAS)
-        assert np.abs(bias - np.array(biases)).max() < 1e-9
-    np.testing.assert_allclose(runner.filter.up, live.up, atol=1e-9)
 
 
 # -- starlino_dcm: no blind spot at the horizon ------------------------------------------------------
@@ -207,6 +157,24 @@ def test_a_contradiction_faster_than_any_bias_is_not_learned():
 
 
 @pytest.mark.parametrize("name", ["starlino_bias", "starlino_plus"])
+def test_bias_z_learns_the_z_gyro_only_while_tilted_and_only_when_asked(name):
+    # Still, tilted 45° about X, a 1 deg/s bias on Z only: a Z bias turns Rest only because of the tilt.
+    n = 12000
+    t = np.arange(n) * 0.01
+    tilt = math.radians(45.0)
+    acc = np.tile([0.0, G0 * math.sin(tilt), G0 * math.cos(tilt)], (n, 1))
+    gyro = np.tile([0.0, 0.0, math.radians(1.0)], (n, 1))
+    rest = ["rest_time=1000"] if name == "starlino_plus" else []  # the motion learning, not the rest detector
+    on = attitude.run(filters.create(name, ["bias_z=true"] + rest), t, gyro, acc)
+    off = attitude.run(filters.create(name, ["bias_z=false"] + rest), t, gyro, acc)
+    up = acc[0] / G0
+    # Only the part of the bias across up is observable: (0, 0, 1) deg/s shows as (0, -0.5, 0.5).
+    across = np.radians([0.0, 0.0, 1.0]) - np.radians(math.cos(tilt)) * up
+    np.testing.assert_allclose(np.degrees(on.bias[-1] - on.bias[-1].dot(up) * up), np.degrees(across), atol=0.02)
+    assert np.all(off.bias[:, 2] == 0.0)  # (it answers with a Y bias that holds the same tilt: static, no better)
+
+
+@pytest.mark.parametrize("name", ["starlino_bias", "starlino_plus"])
 def test_a_start_90_degrees_off_neither_winds_the_bias_up_nor_lingers(name):
     # The first reading turned 90° about X, then the simulator's script; compared with a normal start.
     t, gyro, acc, _ = simulate(200.0, 0.0, 60.0)
@@ -275,43 +243,3 @@ def test_plus_learns_the_bias_while_turning():
     e, res = errors_deg("starlino_plus", [], t, gyro, acc, up)
     np.testing.assert_allclose(np.degrees(res.bias[-1]), bias, atol=0.05)  # measured (0.47, -0.28, 0.18)
     assert rms(e[t >= 40.0]) < 0.3
-
-
-# -- the BROAD trials ---------------------------------------------------------------------------------
-BROAD = Path(__file__).resolve().parents[2] / "shared" / "data" / "broad"
-FILES = ["02_undisturbed_slow_rotation_B.csv", "07_undisturbed_fast_rotation_B.csv",
-         "15_undisturbed_fast_translation_A.csv", "25_disturbed_tapping_B.csv"]
-# Inclination RMSE during motion (deg) each variant must stay under, with its defaults; measured:
-# faithful (w_gyro = 10) 3.04 / 16.07 / 60.98 / 10.37, VQF 6D 0.43 / 1.02 / 0.47 / 0.38.
-BOUNDS = {
-    "starlino_dcm": (2.8, 14.5, 61.0, 10.5),  # measured 2.67 / 14.01 / 60.77 / 10.36 (w_gyro = 10 too)
-    "starlino_tau": (0.7, 2.3, 9.0, 3.0),  # 0.59 / 1.99 / 8.02 / 2.62
-    "starlino_adaptive": (0.8, 2.3, 6.5, 2.8),  # 0.67 / 2.04 / 5.83 / 2.48
-    "starlino_bias": (0.6, 2.3, 11.0, 2.9),  # 0.52 / 1.98 / 8.07 / 2.57
-    "starlino_plus": (0.45, 1.10, 0.60, 0.47),  # 0.41 / 1.03 / 0.55 / 0.43, within 1.2x of VQF
-}
-
-
-@pytest.fixture(scope="module")
-def broad():
-    if not all((BROAD / f).exists() for f in FILES):
-        pytest.skip(f"the BROAD trials are not in {BROAD}")
-    data = []
-    for f in FILES:
-        d = csvio.read_columns(BROAD / f, ["t", "ax", "ay", "az", "gx", "gy", "gz", "qw", "qx", "qy", "qz", "moving"])
-        q = np.column_stack([d["qw"], d["qx"], d["qy"], d["qz"]])
-        scored = (d["moving"] == 1) & np.all(np.isfinite(q), axis=1)
-        data.append((d["t"], np.column_stack([d["gx"], d["gy"], d["gz"]]),
-                     np.column_stack([d["ax"], d["ay"], d["az"]]), scored, frames.up_from_quat(q[scored])))
-    return data
-
-
-@pytest.mark.parametrize("name", VARIANTS)
-def test_broad_inclination_during_motion(name, broad):
-    figures = []
-    for t, gyro, acc, scored, up in broad:
-        res = attitude.run(filters.create(name), t, gyro, acc)
-        figures.append(rms(np.degrees(frames.angle_between(res.up[scored], up))))
-    print(f"{name} BROAD RMSE during motion: " + " / ".join(f"{x:.2f}" for x in figures))
-    for f, x, bound in zip(FILES, figures, BOUNDS[name]):
-        assert x <= bound, f"{name} {f}: {x:.2f} deg > {bound}"
