@@ -93,10 +93,11 @@ class FusionAhrs(LibraryFilter):
         if gyro is None:
             g = _ZERO  # an untrusted gyro moves nothing, and does not teach the offset estimator
         else:
-            g = np.array(gyro) / DEG
+            g = [gyro[0] / DEG, gyro[1] / DEG, gyro[2] / DEG]
             if self._offset is not None:
                 g = self._offset.update(g)
-        a = _ZERO if acc is None else np.array(acc) / STANDARD_GRAVITY  # a zero reading: Fusion skips it
+        # (a zero reading: Fusion skips it)
+        a = _ZERO if acc is None else [acc[0] / STANDARD_GRAVITY, acc[1] / STANDARD_GRAVITY, acc[2] / STANDARD_GRAVITY]
         self._ahrs.update_no_magnetometer(g, a)
         q = self._ahrs.get_quaternion()
         norm2 = float(q @ q)

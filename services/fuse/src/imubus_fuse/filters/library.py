@@ -24,6 +24,10 @@ class LibraryFilter(Filter):
         self._initialised = False
         self._q, self._up = IDENTITY, UP
         self._bias = _NO_BIAS if self.has_bias else None
+        # update()'s one sample, and the guard's decision on it
+        self._in = np.zeros(1, dtype=driver.SAMPLE)
+        self._in_flat = self._in.view(np.float64)
+        self._decision = (np.zeros(1, dtype=np.int64), np.zeros(1), np.zeros(1, dtype=np.int64))
 
     @property
     def initialised(self) -> bool:
@@ -41,6 +45,15 @@ class LibraryFilter(Filter):
     def bias(self):
         return self._bias
 
+    def update(self, gyro, acc, dt: float, acc_trusted: bool = True, gyro_trusted: bool = True) -> int:
+        # run_batch on one sample without building arrays: the cost of one live sample.
+        self._in_flat[:] = (gyro[0], gyro[1], gyro[2], acc[0], acc[1], acc[2], dt, acc_trusted, gyro_trusted)
+        action, dt_eff, flags = self._decision
+        self._initialised = bool(driver.decide(self._in, self._initialised, self.params.max_dt, self.has_bias,
+                                               self._counts, action, dt_eff, flags))
+        return self._one(int(action[0]), list(gyro) if gyro_trusted else None, list(acc) if acc_trusted else None,
+                         float(dt_eff[0]), int(flags[0]))
+
     def run_batch(self, gyro, acc, dt, acc_trusted=None, gyro_trusted=None) -> Batch:
         inp = driver.samples(gyro, acc, dt, acc_trusted, gyro_trusted)
         n = len(inp)
@@ -53,22 +66,28 @@ class LibraryFilter(Filter):
                      flags=flags.astype(np.uint32))
 
     def _steps(self, inp, action, dt, flags, rows, lo: int, hi: int) -> None:
-        """Samples lo..hi-1 as the guard decided: initialise, step (through the safety net) or republish."""
+        """Samples lo..hi-1 of a batch, one by one as update() takes them; their outputs into rows."""
         gyro, acc = inp["gyro"][lo:hi].tolist(), inp["acc"][lo:hi].tolist()
         g_ok, a_ok = inp["gyro_ok"][lo:hi].tolist(), inp["acc_ok"][lo:hi].tolist()
+        dts, fl, out = dt[lo:hi].tolist(), flags[lo:hi].tolist(), []
         for k, a in enumerate(action[lo:hi].tolist()):
-            i = lo + k
-            if a == driver.INIT:
-                self._initialise(acc[k])
-            elif a == driver.STEP:
-                before = self._up
-                flags[i] |= self._step(gyro[k] if g_ok[k] else None, acc[k] if a_ok[k] else None, dt[i])
-                if not is_unit(self._up):
-                    # Never publish a broken state: a fresh library from the last good up, as if read.
-                    self._counts[_NUMERIC] += 1
-                    counts, initialised = self._counts, self._initialised
-                    self.reset()
-                    self._counts, self._initialised = counts, initialised
-                    self._initialise(before)
-                    flags[i] |= INPUT_REJECTED
-            rows[i] = self._q + self._up + (self._bias or _NO_BIAS)
+            fl[k] = self._one(a, gyro[k] if g_ok[k] else None, acc[k] if a_ok[k] else None, dts[k], fl[k])
+            out.append(self._q + self._up + (self._bias or _NO_BIAS))
+        flags[lo:hi], rows[lo:hi] = fl, out
+
+    def _one(self, action: int, gyro, acc, dt: float, flags: int) -> int:
+        """One sample as the guard decided (initialise, step, or neither) through the safety net; its flags."""
+        if action == driver.INIT:
+            self._initialise(acc)
+        elif action == driver.STEP:
+            before = self._up
+            flags |= self._step(gyro, acc, dt)
+            if not is_unit(self._up):
+                # Never publish a broken state: a fresh library from the last good up, as if read.
+                self._counts[_NUMERIC] += 1
+                counts, initialised = self._counts, self._initialised
+                self.reset()
+                self._counts, self._initialised = counts, initialised
+                self._initialise(before)
+                flags |= INPUT_REJECTED
+        return flags

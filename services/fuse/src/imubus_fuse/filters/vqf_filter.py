@@ -46,6 +46,7 @@ class Vqf(LibraryFilter):
         self._vqf = None
         self._ts = 0.0
         self._pending = None  # the initialising reading, fed once the sample time is known
+        self._buf = np.empty(3)
 
     def _initialise(self, acc) -> None:
         a = _acc(acc)
@@ -77,10 +78,16 @@ class Vqf(LibraryFilter):
     def _step(self, gyro, acc, dt) -> int:
         if self._vqf is None:
             self._create(dt)
+        buf = self._buf  # (numpy arrays the library takes; filled, not created, on every sample)
         if gyro is not None:
-            self._vqf.updateGyr(np.array(gyro) * (dt / self._ts))
+            k = dt / self._ts
+            buf[0], buf[1], buf[2] = gyro[0] * k, gyro[1] * k, gyro[2] * k
+            self._vqf.updateGyr(buf)
         if acc is not None:
-            self._vqf.updateAcc(_acc(acc))
+            norm = math.hypot(acc[0], acc[1], acc[2])
+            k = TINY_ACC / norm if norm < TINY_ACC else 1.0
+            buf[0], buf[1], buf[2] = acc[0] * k, acc[1] * k, acc[2] * k
+            self._vqf.updateAcc(buf)
         self._publish()
         return 0
 
