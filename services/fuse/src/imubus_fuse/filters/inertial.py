@@ -36,6 +36,7 @@ import numpy as np
 from . import driver
 from .base import Params, param, register
 from .geometry import kernel, normalise4, rotate_body, up_from_quat
+from .lowpass import butterworth, hold, lowpass
 
 
 @dataclass(frozen=True)
@@ -87,39 +88,6 @@ class InertialParams(Params):
 STATE = driver.state_dtype(("q_g", 4), ("q_a", 4), ("bias", 3), ("bias_cov", (3, 3)), ("acc_lp", (3, 4)),
                            ("bias_lp", (2, 4)), ("rot_lp", (9, 4)), ("rest_gyro", 3), ("rest_acc", 3),
                            ("rest_time", ()), ("motion", ()), ("warm_time", ()), ("warm_samples", ()))
-SQRT2 = math.sqrt(2.0)
-
-
-@kernel
-def _butter(tau, dt, coef):
-    """2nd-order Butterworth low-pass of time constant tau (s) at interval dt: b0, b1, b2, a1, a2 (bilinear)."""
-    fc = SQRT2 / (2.0 * math.pi * tau)  # Hz; VQF's choice: the step response settles like a first order of tau
-    c = math.tan(math.pi * min(fc * dt, 0.49))  # a cut-off above Nyquist: almost no filtering
-    d = c * c + SQRT2 * c + 1.0
-    b0 = c * c / d
-    coef[0], coef[1], coef[2] = b0, 2.0 * b0, b0
-    coef[3], coef[4] = 2.0 * (c * c - 1.0) / d, (1.0 - SQRT2 * c + c * c) / d
-
-
-@kernel
-def _lp(z, x, coef):
-    """One sample x through the Butterworth whose states are z = x[n-1], x[n-2], y[n-1], y[n-2].
-
-    Direct form I: its state does not depend on the coefficients, so a changing dt changes the
-    filter, not its memory.
-    """
-    y = coef[0] * x + coef[1] * z[0] + coef[2] * z[1] - coef[3] * z[2] - coef[4] * z[3]
-    z[1], z[0] = z[0], x
-    z[3], z[2] = z[2], y
-    return y
-
-
-@kernel
-def _lp_hold(z, x):
-    """The Butterworth at rest at input x (its DC gain is 1)."""
-    z[0] = z[1] = z[2] = z[3] = x
-
-
 @kernel
 def _lp_or_mean(z, x, coef, count):
     """The Butterworth, or while warming up (count > 0) the mean of the count inputs so far, held in its states.
@@ -127,9 +95,9 @@ def _lp_or_mean(z, x, coef, count):
     A start from the mean of the first tau_acc seconds is not thrown by one bad first reading.
     """
     if count <= 0.0:
-        return _lp(z, x, coef)
+        return lowpass(z, x, coef)
     m = z[2] + (x - z[2]) / count
-    _lp_hold(z, m)
+    hold(z, m)
     return m
 
 
@@ -174,7 +142,7 @@ def _init(s, p, gyro, acc):
     s.q_g[0], s.q_g[1], s.q_g[2], s.q_g[3] = cr * cp, sr * cp, cr * sp, -sr * sp
     s.q_a[0], s.q_a[1], s.q_a[2], s.q_a[3] = 1.0, 0.0, 0.0, 0.0
     for i in range(3):
-        _lp_hold(s.acc_lp[i], n if i == 2 else 0.0)
+        hold(s.acc_lp[i], n if i == 2 else 0.0)
         s.rest_acc[i] = acc[i]
         s.rest_gyro[i] = 0.0
     q6 = np.empty(4)
@@ -182,11 +150,11 @@ def _init(s, p, gyro, acc):
     rb = np.empty(3)
     _rot(q6, s.bias, rb)
     for i in range(2):
-        _lp_hold(s.bias_lp[i], rb[i])
+        hold(s.bias_lp[i], rb[i])
     H = np.empty((3, 3))
     _matrix(q6, H)
     for k in range(9):
-        _lp_hold(s.rot_lp[k], H[k // 3, k % 3])
+        hold(s.rot_lp[k], H[k // 3, k % 3])
     s.rest_time = 0.0
     s.motion = 0.0
     s.warm_time = s.warm_samples = 0.0
@@ -273,7 +241,7 @@ def _step(s, p, gyro, acc, has_gyro, has_acc, dt):
         x = s.motion / (s.motion + p.motion_level * p.motion_level)
         tau = p.tau_min + (tau - p.tau_min) * x
     coef = np.empty(5)
-    _butter(tau, dt, coef)
+    butterworth(tau, dt, coef)
     s.warm_time += dt
     s.warm_samples += 1.0
     # Warming up: the initialising reading counts as the first of the mean.

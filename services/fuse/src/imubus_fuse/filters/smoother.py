@@ -8,8 +8,8 @@ has the future too. Here, over a whole recording:
 2. the gyro, bias removed, integrated into q_g, the rotation from the sensor to a frame I that
    would be inertial if the gyro were perfect; the accelerometer turned into I;
 3. in I gravity stands still and a linear acceleration integrates to a bounded velocity, so the
-   accelerometer is low-passed there without lag: two first-order passes forward in time and
-   two backward (zero phase, a kernel about 2·tau_acc wide), over the readings that are trusted;
+   accelerometer is low-passed there without lag: inertial's 2nd-order Butterworth of time
+   constant tau_acc run forward in time and then backward (zero phase), over the trusted readings;
 4. the inclination that turns that vector onto earth z (no yaw), after q_g: q, sensor to earth.
 A zero-phase average follows a slow drift of I (what is left of the bias) exactly, where a causal
 one lags it by its time constant. This is the structure of VQF's offline mode (Laidig & Seel 2023),
@@ -24,6 +24,7 @@ import numpy as np
 from .base import Params, param, register
 from .geometry import kernel, normalise4
 from .inertial import Inertial
+from .lowpass import butterworth, hold, lowpass
 from .smoothing import OfflineFilter
 
 
@@ -31,11 +32,11 @@ from .smoothing import OfflineFilter
 class SmootherParams(Params):
     """Time constant of the zero-phase low-pass, and the gyro's axes."""
 
-    # 1.5 s a pass, four passes: a kernel about 3 s wide, VQF's time constant; a translation's Δv is
-    # averaged over it, and a residual gyro bias has no lag to cause.
-    tau_acc: float = param(1.5, unit="s", gt=0.0,
-                           help="time constant of each of the four first-order passes (two forward in time, two "
-                                "backward) that low-pass the accelerometer in the almost-inertial frame")
+    # 3 s, VQF's (and inertial's while accelerated): a translation's Δv is averaged over it, from both
+    # sides, and a residual gyro bias has no lag to cause.
+    tau_acc: float = param(3.0, unit="s", gt=0.0,
+                           help="time constant of the Butterworth low-pass of the accelerometer in the almost-"
+                                "inertial frame, run forward in time and then backward")
     gyro_z_absent: bool = param(False, help="the gyro has no Z axis (a GYRO_Z_ABSENT stream): gz is taken as 0 "
                                             "and no Z bias is estimated")
 
@@ -59,19 +60,26 @@ def strapdown(gyro, bias, dt, zabs, q0, q):
 
 
 @kernel
-def zero_phase(x, dt, tau, passes):
-    """x (m, k) low-passed in place by `passes` first-order passes forward in time, then as many backward."""
+def zero_phase(x, dt, tau):
+    """x (m, k) low-passed in place, forward in time then backward, by inertial's Butterworth of time constant tau.
+
+    Each pass starts at rest at its first sample; dt[i] is the interval before sample i.
+    """
     m, k = x.shape
-    for _ in range(passes):
-        for i in range(1, m):
-            a = -math.expm1(-dt[i] / tau)
-            for j in range(k):
-                x[i, j] = x[i - 1, j] + a * (x[i, j] - x[i - 1, j])
-    for _ in range(passes):
-        for i in range(m - 2, -1, -1):
-            a = -math.expm1(-dt[i + 1] / tau)
-            for j in range(k):
-                x[i, j] = x[i + 1, j] + a * (x[i, j] - x[i + 1, j])
+    coef = np.empty(5)
+    z = np.empty((k, 4))
+    for j in range(k):
+        hold(z[j], x[0, j])
+    for i in range(m):
+        butterworth(tau, dt[max(i, 1)] if m > 1 else 1.0, coef)
+        for j in range(k):
+            x[i, j] = lowpass(z[j], x[i, j], coef)
+    for j in range(k):
+        hold(z[j], x[m - 1, j])
+    for i in range(m - 1, -1, -1):
+        butterworth(tau, dt[min(i + 1, m - 1)] if m > 1 else 1.0, coef)
+        for j in range(k):
+            x[i, j] = lowpass(z[j], x[i, j], coef)
 
 
 def rotate(q, v):
@@ -112,7 +120,7 @@ class Smoother(OfflineFilter):
         # The trusted readings in I, averaged: weights w (0 for an untrusted reading) low-passed alike.
         ok = acc_ok.astype(float)[:, None]
         sums = np.ascontiguousarray(np.column_stack([rotate(q_g, acc) * ok, ok]))
-        zero_phase(sums, dt, self.params.tau_acc, 2)
+        zero_phase(sums, dt, self.params.tau_acc)
         g = sums[:, 0:3] / sums[:, 3:4]
         e = g / np.linalg.norm(g, axis=1, keepdims=True)
         # The inclination taking e onto earth z, no yaw (VQF's accelerometer correction), then q = c ⊗ q_g.
