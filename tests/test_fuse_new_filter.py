@@ -20,7 +20,8 @@ from imubus_fuse.filters.geometry import kernel, norm3, quat_from_up
 class LeakyParams(Params):
     """How fast the estimate follows the accelerometer."""
 
-    tau_dps: float = param(90.0, unit="deg/s", gt=0.0, help="the estimate turns towards the reading at most this fast")
+    tau_dps: float = param(90.0, unit="deg/s", gt=0.0,
+                           help="the estimate turns towards the reading at most this fast")
 
 
 LEAKY_STATE = driver.state_dtype(("up", 3))

@@ -42,8 +42,9 @@ OUTPUT = np.dtype([("up", "<f8", 3), ("q", "<f8", 4), ("bias", "<f8", 3), ("flag
 
 # What the guard decides for a sample.
 REJECT, WAIT, INIT, STEP = 0, 1, 2, 3  # WAIT: not initialised and no trusted accelerometer yet
-_GYRO_NONFINITE, _ACC_NONFINITE = REASONS.index("gyro_nonfinite"), REASONS.index("acc_nonfinite")
-_ACC_ZERO, _ACC_ABSURD, _GYRO_ABSURD = REASONS.index("acc_zero"), REASONS.index("acc_absurd"), REASONS.index("gyro_absurd")
+_GYRO_NONFINITE, _GYRO_ABSURD = REASONS.index("gyro_nonfinite"), REASONS.index("gyro_absurd")
+_ACC_NONFINITE, _ACC_ZERO = REASONS.index("acc_nonfinite"), REASONS.index("acc_zero")
+_ACC_ABSURD = REASONS.index("acc_absurd")
 _TIME, _TIME_JUMP = REASONS.index("time_not_increasing"), REASONS.index("time_jump")
 _NUMERIC = REASONS.index("numeric")
 

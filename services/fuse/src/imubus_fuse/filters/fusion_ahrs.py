@@ -96,8 +96,8 @@ class FusionAhrs(LibraryFilter):
             g = [gyro[0] / DEG, gyro[1] / DEG, gyro[2] / DEG]
             if self._offset is not None:
                 g = self._offset.update(g)
-        # (a zero reading: Fusion skips it)
-        a = _ZERO if acc is None else [acc[0] / STANDARD_GRAVITY, acc[1] / STANDARD_GRAVITY, acc[2] / STANDARD_GRAVITY]
+        g0 = STANDARD_GRAVITY
+        a = _ZERO if acc is None else [acc[0] / g0, acc[1] / g0, acc[2] / g0]  # (a zero reading: Fusion skips it)
         self._ahrs.update_no_magnetometer(g, a)
         q = self._ahrs.get_quaternion()
         norm2 = float(q @ q)

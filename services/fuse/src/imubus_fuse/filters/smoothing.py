@@ -64,8 +64,8 @@ class OfflineFilter(Filter):
             s = inp[idx]
             acc_ok, gyro_ok = s["acc_ok"] != 0, s["gyro_ok"] != 0
             # An untrusted reading was not checked: it reaches the segment as zeros, never as NaN.
-            q, up, bias = self.segment(np.where(gyro_ok[:, None], s["gyro"], 0.0), np.where(acc_ok[:, None], s["acc"], 0.0),
-                                       dt_eff[idx], acc_ok, gyro_ok)
+            gyro, acc = np.where(gyro_ok[:, None], s["gyro"], 0.0), np.where(acc_ok[:, None], s["acc"], 0.0)
+            q, up, bias = self.segment(gyro, acc, dt_eff[idx], acc_ok, gyro_ok)
             rows[idx] = np.column_stack([q, up, bias])
         # Never publish a broken estimate: a row that is not a unit vector repeats the last good one.
         bad = ~(np.abs(np.linalg.norm(rows[moving, 4:7], axis=1) - 1.0) < 1e-9)

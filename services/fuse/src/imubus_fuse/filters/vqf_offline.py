@@ -35,8 +35,8 @@ class VqfOffline(OfflineFilter):
         p = self.params
         ts = float(np.median(dt[1:])) if len(dt) > 1 else 0.01
         scaled = gyro * (np.concatenate([[0.0], dt[1:]]) / ts)[:, None]
-        out = vqf.offlineVQF(np.ascontiguousarray(scaled), np.ascontiguousarray(acc), None, ts,
-                             dict(tauAcc=p.tau_acc, motionBiasEstEnabled=p.motion_bias, restBiasEstEnabled=p.rest_bias))
+        settings = dict(tauAcc=p.tau_acc, motionBiasEstEnabled=p.motion_bias, restBiasEstEnabled=p.rest_bias)
+        out = vqf.offlineVQF(np.ascontiguousarray(scaled), np.ascontiguousarray(acc), None, ts, settings)
         w, x, y, z = out["quat6D"].T
         n = np.sqrt(w * w + x * x + y * y + z * z)
         w, x, y, z = w / n, x / n, y / n, z / n
