@@ -14,10 +14,20 @@ _NOTES = re.compile(r"<!-- notes:(?P<key>[A-Za-z0-9_.-]+) -->\n(?P<body>.*?)<!--
 
 INTRO = """\
 Every algorithm is one file in `services/fuse/src/imubus_fuse/filters/` with a parameters dataclass
-and a class with the common interface (`filters/base.py`); registering it makes it available to the
-fuse service, `imubus-fuse --input` (offline), `imubus eval` and the conformance tests. All are 6D
-filters (accelerometer + gyro, no magnetometer): they estimate the direction of gravity ("up",
-the seed's Rest) and have no yaw reference.
+and a class with the common interface (`filters/base.py`: `update()` one sample, `run_batch()` many);
+registering it makes it available to the fuse service, `imubus-fuse --input` (offline), `imubus eval`
+and the conformance tests. All are 6D filters (accelerometer + gyro, no magnetometer): they estimate
+the direction of gravity ("up", the seed's Rest) and have no yaw reference.
+
+Every sample goes through one driver (`filters/driver.py`): the input guard (non-finite or absurd
+readings, time that does not increase, time jumps), the numeric safety net (a broken state is never
+published) and the batch loop. imubus's own filters are compiled kernels: a typed state record and
+a parameters record in SI (each parameter declares its unit; one that is not SI says so in its
+name, `_dps`, `_deg`, `_g`, `_g_per_s`), an `init`, a `step` and an `output` function, and the same
+compiled loop for `update()` and `run_batch()`. `vqf` and `fusion` step their libraries from Python
+after the same guard. `smoother` and `vqf_offline` are offline only: they estimate each sample from
+the whole recording, so `imubus-fuse --input` and `imubus eval` run them and the live service
+refuses them (`--algorithm all` means the live ones there).
 
 Running several side by side: `imubus-fuse --algorithm starlino,vqf` (or `--algorithm all`) fuses
 one subscription of `imu/<device>/calibrated` into one key per algorithm,

@@ -7,7 +7,8 @@ from pathlib import Path
 from . import metrics
 
 COLUMNS = [  # (header, path into the scores dict, digits)
-    ("RMSE motion °", ("motion", "rmse_deg"), 2), ("RMSE motion, offset removed °", ("motion_offset", "rmse_deg"), 2),
+    ("RMSE motion °", ("motion", "rmse_deg"), 2),
+    ("RMSE motion, offset removed °", ("motion_offset", "rmse_deg"), 2),
     ("p95 motion °", ("motion", "p95_deg"), 2),
     ("max motion °", ("motion", "max_deg"), 1), ("RMSE overall °", ("overall", "rmse_deg"), 2),
     ("p95 overall °", ("overall", "p95_deg"), 2), ("max overall °", ("overall", "max_deg"), 1),
