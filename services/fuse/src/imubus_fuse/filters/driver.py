@@ -113,6 +113,12 @@ def admit(r, initialised, carry, max_dt, has_bias, counts):
 
 
 @kernel
+def decide_one(inp, initialised, max_dt, has_bias, counts):
+    """admit() on the one sample of inp, from Python: (action, dt since the last accepted sample, flags)."""
+    return admit(inp[0], initialised, 0.0, max_dt, has_bias, counts)
+
+
+@kernel
 def decide(inp, initialised, max_dt, has_bias, counts, action, dt, flags):
     """admit() over a batch, for filters stepped outside compiled code; returns whether they end initialised."""
     carry = 0.0
@@ -254,6 +260,7 @@ class KernelFilter(Filter):
         self._in = np.zeros(1, dtype=SAMPLE)
         self._in_flat = self._in.view(np.float64)
         self._out = np.zeros(1, dtype=OUTPUT)
+        self._out_flat = self._out.view(np.float64)
         self._up, self._q, self._bias = UP, IDENTITY, ((0.0, 0.0, 0.0) if self.has_bias else None)
         # Load the compiled loop now (no samples: nothing changes), not when the first sample arrives.
         type(self)._loop(self._s, self._flat, self._fresh, self._p, self._in[:0], self._out[:0], self._counts)
@@ -304,7 +311,7 @@ class KernelFilter(Filter):
         # run_batch on one sample without building arrays: the cost of one live sample.
         self._in_flat[:] = (gyro[0], gyro[1], gyro[2], acc[0], acc[1], acc[2], dt, acc_trusted, gyro_trusted)
         type(self)._loop(self._s, self._flat, self._fresh, self._p, self._in, self._out, self._counts)
-        o = self._out.view(np.float64).tolist()
+        o = self._out_flat.tolist()
         self._up, self._q = (o[0], o[1], o[2]), (o[3], o[4], o[5], o[6])
         if self.has_bias:
             self._bias = (o[7], o[8], o[9])

@@ -24,10 +24,8 @@ class LibraryFilter(Filter):
         self._initialised = False
         self._q, self._up = IDENTITY, UP
         self._bias = _NO_BIAS if self.has_bias else None
-        # update()'s one sample, and the guard's decision on it
-        self._in = np.zeros(1, dtype=driver.SAMPLE)
+        self._in = np.zeros(1, dtype=driver.SAMPLE)  # update()'s one sample
         self._in_flat = self._in.view(np.float64)
-        self._decision = (np.zeros(1, dtype=np.int64), np.zeros(1), np.zeros(1, dtype=np.int64))
 
     @property
     def initialised(self) -> bool:
@@ -48,11 +46,11 @@ class LibraryFilter(Filter):
     def update(self, gyro, acc, dt: float, acc_trusted: bool = True, gyro_trusted: bool = True) -> int:
         # run_batch on one sample without building arrays: the cost of one live sample.
         self._in_flat[:] = (gyro[0], gyro[1], gyro[2], acc[0], acc[1], acc[2], dt, acc_trusted, gyro_trusted)
-        action, dt_eff, flags = self._decision
-        self._initialised = bool(driver.decide(self._in, self._initialised, self.params.max_dt, self.has_bias,
-                                               self._counts, action, dt_eff, flags))
-        return self._one(int(action[0]), list(gyro) if gyro_trusted else None, list(acc) if acc_trusted else None,
-                         float(dt_eff[0]), int(flags[0]))
+        action, dt_eff, flags = driver.decide_one(self._in, self._initialised, self.params.max_dt, self.has_bias,
+                                                  self._counts)
+        if action != driver.REJECT:
+            self._initialised = action >= driver.INIT
+        return self._one(action, gyro if gyro_trusted else None, acc if acc_trusted else None, dt_eff, flags)
 
     def run_batch(self, gyro, acc, dt, acc_trusted=None, gyro_trusted=None) -> Batch:
         inp = driver.samples(gyro, acc, dt, acc_trusted, gyro_trusted)
