@@ -26,6 +26,11 @@ class LibraryFilter(Filter):
         self._bias = _NO_BIAS if self.has_bias else None
         self._in = np.zeros(1, dtype=driver.SAMPLE)  # update()'s one sample
         self._in_flat = self._in.view(np.float64)
+        # Load the compiled guard now, not when the first sample arrives: an all-untrusted sample
+        # that nothing initialised waits, and no batch at all, change and count nothing.
+        driver.decide_one(self._in, False, self.params.max_dt, self.has_bias, self._counts)
+        empty = np.zeros(0, dtype=np.int64)
+        driver.decide(self._in[:0], False, self.params.max_dt, self.has_bias, self._counts, empty, np.zeros(0), empty)
 
     @property
     def initialised(self) -> bool:
