@@ -159,6 +159,23 @@ def test_layout_grows_with_streams():
     rec.send_blueprint(bp)  # a blueprint rerun accepts
 
 
+def test_every_plot_scrolls_with_the_time_cursor():
+    import rerun.blueprint as rrb
+
+    def walk(c):
+        for x in getattr(c, "contents", None) or []:
+            yield x
+            yield from walk(x)
+
+    plots = [v for v in walk(layout.blueprint(["seed"], has_truth=True, window_s=7.0).root_container)
+             if isinstance(v, rrb.TimeSeriesView)]
+    assert len(plots) == 6  # seed and truth angles, raw, acc, gyro, latency
+    for v in plots:
+        text = repr(v.properties["VisibleTimeRanges"])  # the last 7 s up to the cursor, on both timelines
+        assert text.count("'start': -7000000000") == 2 and text.count("'end': 0") == 2, text
+        assert "'timeline': 'sensor_time'" in text and "'timeline': 'host_time'" in text
+
+
 def test_viewer_url():
     assert viewer_url(9090, "rerun+http://127.0.0.1:9876/proxy") == \
         "http://127.0.0.1:9090/?url=rerun%2Bhttp://127.0.0.1:9876/proxy"

@@ -6,14 +6,30 @@ import rerun.blueprint as rrb
 
 from .to_rerun import ACC, ATTITUDE, CALIBRATED, GYRO, RAW, STATUS, TRUTH
 
+DEFAULT_WINDOW_S = 10.0
+TIMELINES = ("sensor_time", "host_time")
+
+
+def scrolling(window_s: float) -> list[rrb.VisibleTimeRange]:
+    """The last window_s seconds before the time cursor, on either timeline: a plot's work stays the same
+    however long the run (the cursor follows the live edge)."""
+    return [rrb.VisibleTimeRange(t, start=rrb.TimeRangeBoundary.cursor_relative(seconds=-window_s),
+                                 end=rrb.TimeRangeBoundary.cursor_relative()) for t in TIMELINES]
+
 
 def _pose_contents(streams: Iterable[str]) -> list[str]:
     return [f"/{p}/pose/**" for p in streams]
 
 
-def blueprint(algorithms: Iterable[str] = (), has_truth: bool = False) -> rrb.Blueprint:
-    """The default layout for the attitude streams seen so far (and the truth, when present)."""
+def blueprint(algorithms: Iterable[str] = (), has_truth: bool = False,
+              window_s: float = DEFAULT_WINDOW_S) -> rrb.Blueprint:
+    """The default layout for the attitude streams seen so far (and the truth, when present); plots show
+    the last window_s seconds."""
     algorithms = sorted(set(algorithms))
+
+    def TimeSeriesView(**kw):  # noqa: N802 (stands for rerun's, with the scrolling window)
+        return rrb.TimeSeriesView(time_ranges=scrolling(window_s), **kw)
+
     truth = [TRUTH] if has_truth else []
     # One 3D view with every box overlaid, then one per stream side by side (truth drawn in each).
     scenes = [rrb.Spatial3DView(name="all attitudes", origin="/",
@@ -23,20 +39,20 @@ def blueprint(algorithms: Iterable[str] = (), has_truth: bool = False) -> rrb.Bl
                for a in algorithms]
     if has_truth:
         scenes.append(rrb.Spatial3DView(name="truth", origin="/", contents=_pose_contents(truth)))
-    angles = [rrb.TimeSeriesView(name=f"{a} angles (deg)", origin=f"/{ATTITUDE}/{a}/angles") for a in algorithms]
+    angles = [TimeSeriesView(name=f"{a} angles (deg)", origin=f"/{ATTITUDE}/{a}/angles") for a in algorithms]
     if has_truth:
-        angles.append(rrb.TimeSeriesView(name="truth angles (deg)", origin=f"/{TRUTH}/angles"))
+        angles.append(TimeSeriesView(name="truth angles (deg)", origin=f"/{TRUTH}/angles"))
     if not angles:
-        angles = [rrb.TimeSeriesView(name="attitude angles (deg)", origin=f"/{ATTITUDE}")]
+        angles = [TimeSeriesView(name="attitude angles (deg)", origin=f"/{ATTITUDE}")]
     signals = rrb.Vertical(
-        rrb.TimeSeriesView(name="raw counts", origin=f"/{RAW}"),
-        rrb.TimeSeriesView(name="accelerometer (m/s²)", origin=f"/{CALIBRATED}/{ACC}"),
-        rrb.TimeSeriesView(name="gyroscope (rad/s)", origin=f"/{CALIBRATED}/{GYRO}"),
+        TimeSeriesView(name="raw counts", origin=f"/{RAW}"),
+        TimeSeriesView(name="accelerometer (m/s²)", origin=f"/{CALIBRATED}/{ACC}"),
+        TimeSeriesView(name="gyroscope (rad/s)", origin=f"/{CALIBRATED}/{GYRO}"),
         name="sensor",
     )
     health = rrb.Vertical(
         rrb.TextLogView(name="service status", origin=f"/{STATUS}"),
-        rrb.TimeSeriesView(name="latency (ms)", origin=f"/{STATUS}"),
+        TimeSeriesView(name="latency (ms)", origin=f"/{STATUS}"),
         name="health",
     )
     return rrb.Blueprint(

@@ -39,3 +39,27 @@ def is_complete(path: str | Path) -> bool:
     import rerun_bindings
 
     return bool(rerun_bindings.check_for_rrd_footer(str(path)))
+
+
+def optimize(path: str | Path, rerun_exe: str, timeout_s: float = 60.0) -> str | None:
+    """Compact a finished .rrd in place with `rerun rrd optimize` (few large chunks); None, or why it was left as is.
+
+    The compacted copy is written beside the file and renamed over it only when complete, so an
+    interrupted run leaves the original, still a valid recording.
+    """
+    import os
+    import subprocess
+
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.optimizing")
+    try:
+        run = subprocess.run([rerun_exe, "rrd", "optimize", str(path), "-o", str(tmp)], capture_output=True,
+                             text=True, timeout=timeout_s)
+        if run.returncode != 0:
+            return (run.stderr.strip().splitlines() or [f"exit {run.returncode}"])[-1]
+        os.replace(tmp, path)
+        return None
+    except (OSError, subprocess.TimeoutExpired) as e:
+        return str(e)
+    finally:
+        tmp.unlink(missing_ok=True)

@@ -1,33 +1,42 @@
-"""The viz service: subscribes to imu/** and draws every stream of its device in rerun.
+"""The viz service: subscribes to imu/** and draws every stream of its device in rerun or Foxglove.
 
 Zenoh callbacks only enqueue (key, payload) on a bounded queue; one worker thread decodes and
-does every rerun call, so the recording is only ever touched from one thread. The worker gathers
-the batches of each stream for a short period and sends them to rerun together: rerun's cost
-(and the .rrd's size) is per call, and single-sample batches at 200 Hz would make both explode.
+does every rerun and Foxglove call, so a recording is only ever touched from one thread. The worker
+hands each batch to every outlet (outlets.py): the live view at the display rate, the .rrd file at
+its own rate, each gathering its streams and sending one call per stream per flush.
 """
 
+import argparse
+import importlib.util
 import json
+import math
 import os
 import queue
+import re
 import shutil
 import socket
 import threading
 import time
 import urllib.parse
+import uuid
 from dataclasses import dataclass, field
 
 import numpy as np
 import zenoh
 
 from imubus_contract import codec, keys, messages
-from imubus_contract.service import Service, make_parser, port_number
+from imubus_contract.service import Service, make_parser, port_number, positive_float
 
-MODES = ("auto", "spawn", "web", "grpc", "save")
+from .outlets import FILE_GATHER_S, LIVE_GATHER_S, Outlet, RerunDrawer
+
+MODES = ("auto", "spawn", "web", "grpc", "save", "foxglove")
 DEFAULT_GRPC_PORT = 9876
 DEFAULT_WEB_PORT = 9090
+DEFAULT_FOXGLOVE_PORT = 8765
 DEFAULT_CONNECT = f"rerun+http://127.0.0.1:{DEFAULT_GRPC_PORT}/proxy"
+DEFAULT_DISPLAY_RATE_HZ = 30.0
+DEFAULT_VIEWER_HISTORY = "300s"
 FLUSH_TIMEOUT_S = 2.0
-GATHER_S = 0.1  # how long batches of one stream are gathered before they go to rerun
 _KINDS = {"raw": messages.Kind.RAW, "calibrated": messages.Kind.CALIBRATED,
           "attitude": messages.Kind.ATTITUDE, "truth": messages.Kind.TRUTH}
 
@@ -35,25 +44,87 @@ _KINDS = {"raw": messages.Kind.RAW, "calibrated": messages.Kind.CALIBRATED,
 def build_parser():
     """The imubus-viz command line."""
     p = make_parser("viz", "Draw every imubus stream of a device (raw, calibrated, each attitude, truth, "
-                           "service health) in rerun: a local viewer, a web viewer, a remote viewer or a file.")
+                           "service health) in rerun (a local viewer, a web viewer, a remote viewer or a file) "
+                           "or serve them to Foxglove.")
     p.add_argument("--mode", choices=MODES, default="auto",
                    help="auto: spawn where there is a display, else web; spawn: start a local rerun viewer "
                         "(falls back to web, with a warning, when no display is set); web: serve the web "
                         "viewer for a browser; grpc: stream to a running viewer at --connect; save: only "
-                        "write --rrd")
+                        "write --rrd; foxglove: serve the streams over the Foxglove WebSocket protocol")
     p.add_argument("--rrd", metavar="PATH", help="also write everything to this .rrd file (required by --mode save)")
+    p.add_argument("--display-rate", type=non_negative_float, default=DEFAULT_DISPLAY_RATE_HZ, metavar="HZ",
+                   help="rate of the live view: each stream reduced to min/max envelopes of 1/HZ seconds "
+                        "(0: every sample)")
+    p.add_argument("--rrd-rate", type=non_negative_float, default=0.0, metavar="HZ",
+                   help="rate of the --rrd file, reduced like the live view (0: every sample)")
+    p.add_argument("--viewer-history", type=history, default=DEFAULT_VIEWER_HISTORY, metavar="SIZE|DURATION",
+                   help="what the viewer's server keeps for a viewer that connects late (web mode; newest data "
+                        "first, so it opens at the live edge): a memory size (256MB, 1GiB, 10%%) or a duration "
+                        f"(60s, 10min), converted at about {history_bytes_per_s(DEFAULT_DISPLAY_RATE_HZ) // 1000} "
+                        "kB/s per 30 Hz of --display-rate")
+    p.add_argument("--plot-window", type=positive_float, default=10.0, metavar="SECONDS",
+                   help="the rerun plots scroll, showing the last SECONDS before the time cursor")
     p.add_argument("--web-port", type=port_number, default=DEFAULT_WEB_PORT, help="HTTP port of the web viewer (web mode)")
     p.add_argument("--grpc-port", type=port_number, default=DEFAULT_GRPC_PORT,
                    help="port of the rerun gRPC server the viewer reads from (web and spawn modes)")
+    p.add_argument("--foxglove-port", type=port_number, default=DEFAULT_FOXGLOVE_PORT,
+                   help="port of the Foxglove WebSocket server (foxglove mode)")
     p.add_argument("--bind", default="127.0.0.1", metavar="ADDRESS",
-                   help="address the web viewer and gRPC server listen on (web mode); 0.0.0.0 opens them to "
-                        "every network, with no authentication: prefer an SSH tunnel, or viz on the laptop as a "
-                        "monitor of the robot's router (docs/deployment.md)")
+                   help="address the web viewer, gRPC server and Foxglove server listen on (web and foxglove "
+                        "modes); 0.0.0.0 opens them to every network, with no authentication: prefer an SSH "
+                        "tunnel, or viz on the laptop as a monitor of the robot's router (docs/viewing.md)")
     p.add_argument("--connect", default=DEFAULT_CONNECT, metavar="URL",
                    help="rerun viewer to stream to (grpc mode), rerun+http://HOST:PORT/proxy")
-    p.add_argument("--queue-size", type=int, default=1024, metavar="BATCHES",
+    p.add_argument("--queue-size", type=int, default=8192, metavar="BATCHES",
                    help="batches waiting to be drawn before new ones are dropped (and counted)")
     return p
+
+
+def non_negative_float(text: str) -> float:
+    """An argparse type: a finite number >= 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text!r}")
+    return value
+
+
+# What the live view costs the server per second at 30 Hz (raw, calibrated, two attitudes, truth, status),
+# measured by bench/viewer.py, with a margin: a duration of history becomes a memory bound through it.
+_HISTORY_BYTES_PER_S_AT_30HZ = 60_000
+_DURATION_UNITS = {"s": 1, "min": 60, "h": 3600}
+_SIZE = re.compile(r"^\d+(\.\d+)?\s*(B|kB|KB|KiB|MB|MiB|GB|GiB|TB|TiB)$|^\d+(\.\d+)?%$")
+
+
+def history_bytes_per_s(display_rate_hz: float) -> int:
+    """Estimated bytes per second the viewer's server buffers at a display rate (Hz; 0: full rate at 1 kHz)."""
+    rate = display_rate_hz or 1000.0
+    return int(_HISTORY_BYTES_PER_S_AT_30HZ * max(rate, 1.0) / 30.0)
+
+
+def history(text: str) -> str | float:
+    """An argparse type: a memory size as rerun reads it ('256MB', '10%'), or a duration in seconds (float)."""
+    t = text.strip()
+    m = re.fullmatch(r"(\d+(?:\.\d+)?)\s*(s|min|h)", t)
+    if m:
+        seconds = float(m.group(1)) * _DURATION_UNITS[m.group(2)]
+        if seconds <= 0:
+            raise argparse.ArgumentTypeError(f"a history must be longer than 0 s, got {text!r}")
+        return seconds
+    if _SIZE.match(t):
+        return t.replace(" ", "")
+    raise argparse.ArgumentTypeError(f"{text!r} is neither a memory size (256MB, 1GiB, 10%) nor a duration "
+                                     "(60s, 10min, 1h)")
+
+
+def server_memory_limit(args) -> str:
+    """--viewer-history as the memory size rerun's server takes."""
+    h = args.viewer_history
+    if isinstance(h, str):
+        return h
+    return f"{max(1, round(h * history_bytes_per_s(args.display_rate) / 1e6))}MB"
 
 
 def has_display(env=os.environ) -> bool:
@@ -85,80 +156,126 @@ def viewer_url(web_port: int, grpc_url: str, host: str = "127.0.0.1") -> str:
 
 @dataclass
 class Outputs:
-    """The recording and whatever must be closed with it."""
+    """The outlets and whatever must be closed with them."""
 
-    rec: object
+    outlets: list = field(default_factory=list)
+    recordings: list = field(default_factory=list)
     closers: list = field(default_factory=list)
     url: str | None = None
+    rrd: str | None = None  # compacted once it is complete
 
     def close(self, log) -> None:
         """Flush everything to the sinks, then close them (completing the .rrd file)."""
-        try:
-            # Bounded: an unreachable remote viewer must not hold up the exit.
-            self.rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
-        except Exception as e:
-            log.warning("rerun flush incomplete: %s", e)
-        finally:
-            self.rec.disconnect()
-            for close in self.closers:
-                close()
+        for rec in self.recordings:
+            try:
+                # Bounded: an unreachable remote viewer must not hold up the exit.
+                rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+            except Exception as e:
+                log.warning("rerun flush incomplete: %s", e)
+            finally:
+                rec.disconnect()
+        for close in self.closers:
+            close()
+        if self.rrd and os.path.exists(self.rrd):
+            from .rrd import optimize
+
+            exe = viewer_executable()
+            why = optimize(self.rrd, exe) if exe else "the rerun executable is missing"
+            if why:
+                log.warning("%s left as written, not compacted: %s", self.rrd, why)
+
+
+def resolve_mode(mode: str, log) -> str:
+    """The mode to run: auto and spawn without a display become web."""
+    if mode == "auto":
+        return "spawn" if has_display() else "web"
+    if mode == "spawn" and not has_display():
+        print("no display (DISPLAY and WAYLAND_DISPLAY are unset): serving the web viewer instead", flush=True)
+        log.warning("no display: falling back from spawn to web mode")
+        return "web"
+    return mode
 
 
 def open_outputs(args, log) -> Outputs:
-    """Create the recording and its sinks for the chosen mode (plus a file sink with --rrd)."""
+    """The outlets of the chosen mode: the live view at --display-rate, plus the .rrd file at --rrd-rate."""
     import rerun as rr
 
     from . import layout
-    from .webproxy import WebViewerProxy
 
-    rec = rr.RecordingStream("imubus", make_default=False)
-    sinks, out = [], Outputs(rec)
-    if args.rrd:
-        sinks.append(rr.FileSink(args.rrd))
-    mode = args.mode
-    if mode == "auto":
-        mode = "spawn" if has_display() else "web"
-    elif mode == "spawn" and not has_display():
-        print("no display (DISPLAY and WAYLAND_DISPLAY are unset): serving the web viewer instead", flush=True)
-        log.warning("no display: falling back from spawn to web mode")
-        mode = "web"
+    out = Outputs()
+    mode = resolve_mode(args.mode, log)
+    recording_id = str(uuid.uuid4())  # the live view and the file are one recording, seen twice
+
+    def recording(*sinks):
+        rec = rr.RecordingStream("imubus", recording_id=recording_id, make_default=False)
+        rec.set_sinks(*sinks, default_blueprint=layout.blueprint(window_s=args.plot_window))
+        out.recordings.append(rec)
+        return rec
+
+    live = None
     if mode == "spawn":
-        rr.spawn(port=args.grpc_port, connect=False, executable_path=viewer_executable(), recording=rec)
-        sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{args.grpc_port}/proxy"))
+        rr.spawn(port=args.grpc_port, connect=False, executable_path=viewer_executable(),
+                 server_memory_limit=server_memory_limit(args))
+        live = recording(rr.GrpcSink(f"rerun+http://127.0.0.1:{args.grpc_port}/proxy"))
     elif mode == "grpc":
-        sinks.append(rr.GrpcSink(args.connect))
+        live = recording(rr.GrpcSink(args.connect))
     elif mode == "web":
-        server = rr.GrpcServerSink(bind_ip=args.bind, port=args.grpc_port)
-        sinks.append(server)
-    rec.set_sinks(*sinks, default_blueprint=layout.blueprint())
-    if mode == "web":
-        host = "127.0.0.1" if args.bind in ("0.0.0.0", "::") else args.bind
-        grpc_url = f"rerun+http://{host}:{args.grpc_port}/proxy"
-        upstream = free_port()
-        rr.serve_web_viewer(web_port=upstream, open_browser=False, connect_to=grpc_url)
-        proxy = WebViewerProxy(args.bind, args.web_port, upstream, args.grpc_port).start()
-        out.closers.append(proxy.close)
-        out.url = viewer_url(proxy.port, grpc_url, host)
-        print(f"open {out.url} in a browser"
-              + (" (from another machine, use this host's address instead of 127.0.0.1)" if host != args.bind else ""),
-              flush=True)
-    log.info("rerun mode %s%s", mode, f", also writing {args.rrd}" if args.rrd else "")
+        live = recording(rr.GrpcServerSink(bind_ip=args.bind, port=args.grpc_port,
+                                           server_memory_limit=server_memory_limit(args), newest_first=True))
+        _serve_web_viewer(args, out)
+    elif mode == "foxglove":
+        _serve_foxglove(args, out)
+    if live is not None:
+        out.outlets.append(Outlet("live", RerunDrawer(live, args.plot_window), args.display_rate, LIVE_GATHER_S))
+    if args.rrd:
+        out.rrd = args.rrd
+        out.outlets.append(Outlet("rrd", RerunDrawer(recording(rr.FileSink(args.rrd)), args.plot_window), args.rrd_rate, FILE_GATHER_S))
+    log.info("mode %s at %g Hz%s", mode, args.display_rate,
+             f", also writing {args.rrd} at {args.rrd_rate or 'full'} Hz" if args.rrd else "")
     return out
 
 
+def _serve_web_viewer(args, out: Outputs) -> None:
+    import rerun as rr
+
+    from .webproxy import WebViewerProxy
+
+    host = "127.0.0.1" if args.bind in ("0.0.0.0", "::") else args.bind
+    grpc_url = f"rerun+http://{host}:{args.grpc_port}/proxy"
+    upstream = free_port()
+    rr.serve_web_viewer(web_port=upstream, open_browser=False, connect_to=grpc_url)
+    proxy = WebViewerProxy(args.bind, args.web_port, upstream, args.grpc_port).start()
+    out.closers.append(proxy.close)
+    out.url = viewer_url(proxy.port, grpc_url, host)
+    print(f"open {out.url} in a browser"
+          + (" (from another machine, use this host's address instead of 127.0.0.1)" if host != args.bind else ""),
+          flush=True)
+
+
+def _serve_foxglove(args, out: Outputs) -> None:
+    import foxglove
+
+    from .to_foxglove import FoxgloveDrawer
+
+    context = foxglove.Context()  # this server's channels only, not the SDK's global ones
+    server = foxglove.start_server(name=f"imubus {args.device}", host=args.bind, port=args.foxglove_port,
+                                   context=context)
+    out.closers.append(server.stop)
+    out.outlets.append(Outlet("foxglove", FoxgloveDrawer(context), args.display_rate, LIVE_GATHER_S))
+    host = "127.0.0.1" if args.bind in ("0.0.0.0", "::") else args.bind
+    out.url = f"ws://{host}:{server.port}"
+    print(f"Foxglove: open a connection to {out.url} (Foxglove WebSocket)", flush=True)
+
+
 class Dispatcher:
-    """Decodes queued samples by key and payload kind and hands them to the rerun mapping (one thread)."""
+    """Decodes queued samples by key and payload kind and hands them to every outlet (one thread)."""
 
-    def __init__(self, svc: Service, rec):
-        from . import layout
-        from .to_rerun import RerunMapper
-
-        self.svc, self.rec, self._layout = svc, rec, layout
-        self.mapper = RerunMapper(rec)
-        self._pending: dict[tuple[str, str | None], list[np.ndarray]] = {}
+    def __init__(self, svc: Service, outlets: list[Outlet]):
+        self.svc, self.outlets = svc, outlets
+        self._pending: dict[tuple[str, str | None], list[np.ndarray]] = {}  # decoded, not yet gathered
         # Liveliness changes from Zenoh's threads, drawn by flush(): kept apart from the bounded queue so
         # that a service's coming or going is never dropped with the samples of a full queue.
-        self._presence: list[tuple[str, bool]] = []
+        self._presence: list[tuple[str, bool, int]] = []
         self._presence_lock = threading.Lock()
 
     def presence(self, key: str, alive: bool) -> None:
@@ -169,7 +286,7 @@ class Dispatcher:
             return
         if device == self.svc.device and service:
             with self._presence_lock:
-                self._presence.append((service, alive))
+                self._presence.append((service, alive, time.time_ns()))  # when it happened, not when drawn
 
     def handle(self, key: str, payload: bytes) -> None:
         """One Zenoh sample: dispatch it, counting and logging anything unusable."""
@@ -198,7 +315,11 @@ class Dispatcher:
         if not isinstance(report, dict):
             self.svc.drop("bad_json", f"status of {service} is not a JSON object")
             return
-        self.mapper.status(service, report)
+        for outlet in self.outlets:
+            try:
+                outlet.drawer.status(service, report)
+            except Exception as e:  # drawing the health view must not end the drawing
+                self.svc.drop("render", f"status of {service} ({outlet.name}): {type(e).__name__}: {e}")
         self.svc.count("status_reports")
 
     def _batch(self, kind: str, name: str | None, payload: bytes) -> None:
@@ -210,65 +331,91 @@ class Dispatcher:
         if kind == "attitude" and name is None:
             self.svc.drop("bad_key", "attitude key without an algorithm name")
             return
-        self._pending.setdefault((kind, name), []).append(batch)
+        if len(batch):
+            self._pending.setdefault((kind, name), []).append(batch)
 
-    def flush(self) -> None:
-        """Draw the services that came or went, then send the gathered batches of every stream, one call per stream."""
-        with self._presence_lock:
-            presence, self._presence = self._presence, []
-        for service, alive in presence:
-            try:
-                self.mapper.liveliness(service, alive)
-            except Exception as e:  # drawing the health view must not end the drawing
-                self.svc.drop("render", f"liveliness of {service}: {type(e).__name__}: {e}")
+    def gather(self) -> None:
+        """Hand what arrived since the last call to every outlet, one batch per stream, counting it once.
+
+        Per-sample work is done here on whole streams: at 1 kHz with one sample per message, per-message
+        numpy calls would cost more than the drawing.
+        """
         pending, self._pending = self._pending, {}
         for (kind, name), batches in pending.items():
-            try:
-                self._draw(kind, name, np.concatenate(batches))
-            except Exception as e:  # one bad stream must not end the drawing
-                self.svc.drop("render", f"{kind}: {type(e).__name__}: {e}")
+            batch = join(batches)
+            good = _finite(kind, batch)
+            skipped = len(batch) - int(np.count_nonzero(good))
+            if skipped:
+                self.svc.drop("nonfinite", f"{kind}{'/' + name if name else ''}: {skipped} samples with a "
+                                           f"non-finite quaternion", skipped)
+                batch = batch[good]
+            self.svc.count(f"{kind}_samples", len(batch))
+            if len(batch):
+                self.svc.observe_latency(batch["t_host_ns"].astype(np.int64))
+                for outlet in self.outlets:
+                    outlet.add(kind, name, batch)
 
-    def _draw(self, kind: str, name: str | None, batch: np.ndarray) -> None:
-        svc, m = self.svc, self.mapper
-        before = (len(m.algorithms), m.has_truth)
-        skipped = 0
-        if kind == "raw":
-            written = m.raw(batch)
-        elif kind == "calibrated":
-            written = m.calibrated(batch)
-        elif kind == "attitude":
-            written, skipped = m.attitude(name, batch)
-        else:
-            written, skipped = m.truth(batch)
-        if skipped:
-            svc.drop("nonfinite", f"{kind}{'/' + name if name else ''}: {skipped} samples with a non-finite quaternion",
-                     skipped)
-        svc.count(f"{kind}_samples", written)
-        if len(batch):
-            svc.observe_latency(batch["t_host_ns"].astype(np.int64))
-        if (len(m.algorithms), m.has_truth) != before:
-            # A new stream: extend the layout with its views.
-            self.rec.send_blueprint(self._layout.blueprint(m.algorithms, m.has_truth))
+    def flush(self, outlet: Outlet, final: bool = False) -> None:
+        """Draw the services that came or went, then the outlet's gathered streams, one call per stream."""
+        with self._presence_lock:
+            presence, self._presence = self._presence, []
+        for service, alive, t_ns in presence:
+            for o in self.outlets:
+                try:
+                    o.drawer.liveliness(service, alive, t_ns)
+                except Exception as e:  # drawing the health view must not end the drawing
+                    self.svc.drop("render", f"liveliness of {service} ({o.name}): {type(e).__name__}: {e}")
+        for kind, name, rows in outlet.take(final):
+            try:
+                outlet.drawer.draw(kind, name, rows)
+            except Exception as e:  # one bad stream must not end the drawing
+                self.svc.drop("render", f"{kind} ({outlet.name}): {type(e).__name__}: {e}")
+
+
+def _finite(kind: str, batch: np.ndarray) -> np.ndarray:
+    """Rows whose quaternion (and truth's up vector) is finite and non-zero; all rows of other kinds."""
+    if kind not in ("attitude", "truth"):
+        return np.ones(len(batch), bool)
+    good = np.all(np.isfinite(batch["q"]), axis=1) & (np.linalg.norm(batch["q"], axis=1) > 0)
+    if kind == "truth":
+        good &= np.all(np.isfinite(batch["up"]), axis=1)
+    return good
+
+
+def join(batches: list[np.ndarray]) -> np.ndarray:
+    """One batch from many of one dtype (np.concatenate is slow on many small structured arrays)."""
+    if len(batches) == 1:
+        return batches[0]
+    return np.frombuffer(b"".join(b.tobytes() for b in batches), dtype=batches[0].dtype)
 
 
 def _work(q: queue.Queue, dispatcher: Dispatcher, svc: Service) -> None:
-    deadline = time.monotonic() + GATHER_S
+    gather_s = min([LIVE_GATHER_S] + [o.gather_s for o in dispatcher.outlets])
+    deadlines = [time.monotonic() + o.gather_s for o in dispatcher.outlets]
+    next_gather = time.monotonic() + gather_s
     while True:
         try:
-            item = q.get(timeout=max(0.0, deadline - time.monotonic()))
+            item = q.get(timeout=max(0.0, min(deadlines + [next_gather]) - time.monotonic()))
         except queue.Empty:
             item = ()
         if item is None:
-            dispatcher.flush()
+            dispatcher.gather()
+            for o in dispatcher.outlets:
+                dispatcher.flush(o, final=True)
             return
         if item:
             try:
                 dispatcher.handle(*item)
             except Exception as e:  # one bad sample must not end the drawing
                 svc.drop("render", f"{type(e).__name__}: {e}")
-        if time.monotonic() >= deadline:
-            dispatcher.flush()
-            deadline = time.monotonic() + GATHER_S
+        now = time.monotonic()
+        if now >= next_gather:
+            dispatcher.gather()
+            next_gather = now + gather_s
+        for i, o in enumerate(dispatcher.outlets):
+            if now >= deadlines[i]:
+                dispatcher.flush(o)
+                deadlines[i] = now + o.gather_s
 
 
 def configure(args) -> None:
@@ -277,6 +424,8 @@ def configure(args) -> None:
         raise ValueError("--mode save needs --rrd PATH")
     if args.queue_size < 1:
         raise ValueError("--queue-size must be at least 1")
+    if args.mode == "foxglove" and importlib.util.find_spec("foxglove") is None:
+        raise ValueError("--mode foxglove needs the foxglove-sdk package (pip install foxglove-sdk)")
 
 
 def main(argv=None) -> int:
@@ -294,9 +443,9 @@ def main(argv=None) -> int:
         try:
             out = open_outputs(args, svc.log)
         except Exception as e:
-            svc.log.error("cannot start rerun: %s", e)
+            svc.log.error("cannot start the viewer: %s", e)
             return 1
-        svc.detail = {"mode": args.mode, "rrd": args.rrd, "url": out.url}
+        svc.detail = {"mode": args.mode, "rrd": args.rrd, "url": out.url, "display_rate_hz": args.display_rate}
         q: queue.Queue = queue.Queue(maxsize=args.queue_size)
 
         def on_sample(sample) -> None:
@@ -307,7 +456,7 @@ def main(argv=None) -> int:
             except queue.Full:
                 svc.drop("queue_full", f"drawing falls behind; queue of {args.queue_size} batches is full")
 
-        dispatcher = Dispatcher(svc, out.rec)
+        dispatcher = Dispatcher(svc, out.outlets)
         worker = threading.Thread(target=_work, args=(q, dispatcher, svc), name="viz-worker")
         worker.start()
         subs = [svc.session.declare_subscriber(keys.ALL, on_sample),

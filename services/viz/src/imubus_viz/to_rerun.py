@@ -141,8 +141,8 @@ class RerunMapper:
             index = [rr.TimeColumn("host_time", timestamp=np.array([0]).astype("datetime64[ns]"))]
         return index
 
-    def liveliness(self, service: str, alive: bool) -> None:
-        """A service's liveliness token was declared (alive) or withdrawn: one line in its status log."""
+    def liveliness(self, service: str, alive: bool, t_ns: int | None = None) -> None:
+        """A service's liveliness token was declared (alive) or withdrawn at t_ns (default now): a status line."""
         was = self.alive.get(service)
         self.alive[service] = alive
         if alive:
@@ -153,7 +153,7 @@ class RerunMapper:
         else:
             text, level = (f"{service} gone: its liveliness token is withdrawn (it crashed, was killed or lost its "
                            f"link); its last status no longer holds", "ERROR")
-        self.rec.send_columns(f"{STATUS}/{service}", indexes=self._status_index(time.time_ns()),
+        self.rec.send_columns(f"{STATUS}/{service}", indexes=self._status_index(t_ns or time.time_ns()),
                               columns=rr.TextLog.columns(text=[text], level=[level]))
 
     def status(self, service: str, report: dict) -> None:
