@@ -10,7 +10,7 @@ STAMP := $(VENV)/.installed
 $(STAMP): constraints.txt $(addsuffix /pyproject.toml,$(PACKAGES))
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check -c constraints.txt \
-		$(addprefix -e ,$(PACKAGES)) pytest pytest-timeout hypothesis mcap mcap-ros2-support
+		$(addprefix -e ,$(PACKAGES)) pytest pytest-timeout hypothesis mcap mcap-ros2-support websockets
 	touch $@
 
 demo: $(STAMP)

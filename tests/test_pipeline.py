@@ -88,5 +88,5 @@ def test_pipeline_follows_the_truth_and_stops_cleanly(tmp_path):
     published = int(re.search(r"acquire: stopped: \{'samples_published': (\d+)", proc.stderr).group(1))
     from imubus_viz.rrd import summary
     rows = summary(rrd)
-    for entity in ("raw/AdcRx", "calibrated/acc/x", "attitude/starlino/pose", "truth/pose"):
+    for entity in ("raw", "calibrated/acc", "attitude/starlino/pose", "truth/pose"):
         assert rows.get(entity) == published, (entity, rows.get(entity), published)

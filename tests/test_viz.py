@@ -63,12 +63,11 @@ def test_raw_and_calibrated_one_row_per_sample(tmp_path):
     path = _record(tmp_path, fill)
     assert rrd.is_complete(path)
     s = rrd.summary(path)
-    for ch in RAW_CHANNELS:
-        assert s[f"raw/{ch}"] == 7
-    for axis in "xyz":
-        assert s[f"calibrated/acc/{axis}"] == 4 and s[f"calibrated/gyro/{axis}"] == 4
-    assert rrd.column(path, "raw/AdcRy", "Scalars:scalars") == [[10 * i + 1] for i in range(7)]
-    assert rrd.column(path, "calibrated/acc/z", "Scalars:scalars") == [[9.81]] * 4
+    assert s["raw"] == 7 and s["calibrated/acc"] == 4 and s["calibrated/gyro"] == 4
+    assert rrd.column(path, "raw", "Scalars:scalars") == [[10 * i + c for c in range(6)] for i in range(7)]
+    assert rrd.column(path, "raw", "SeriesLines:names", static=True) == [list(RAW_CHANNELS)]
+    assert rrd.column(path, "calibrated/acc", "Scalars:scalars") == [[0.0, 0.0, 9.81]] * 4
+    assert rrd.column(path, "calibrated/gyro", "SeriesLines:names", static=True) == [["x", "y", "z"]]
 
 
 def test_gyro_z_absent_skips_z(tmp_path):
@@ -78,9 +77,11 @@ def test_gyro_z_absent_skips_z(tmp_path):
     cal["flags"] = GYRO_Z_ABSENT
     path = _record(tmp_path, lambda m: (m.raw(raw), m.calibrated(cal)))
     s = rrd.summary(path)
-    assert s["raw/AdcGyroYZ"] == 5 and "raw/AdcGyroZ" not in s
-    assert s["calibrated/gyro/y"] == 5 and "calibrated/gyro/z" not in s
-    assert s["calibrated/acc/z"] == 5
+    assert [len(row) for row in rrd.column(path, "raw", "Scalars:scalars")] == [5] * 5
+    assert rrd.column(path, "raw", "SeriesLines:names", static=True) == [list(RAW_CHANNELS[:5])]
+    assert [len(row) for row in rrd.column(path, "calibrated/gyro", "Scalars:scalars")] == [2] * 5
+    assert rrd.column(path, "calibrated/gyro", "SeriesLines:names", static=True) == [["x", "y"]]
+    assert s["calibrated/acc"] == 5
 
 
 def test_attitude_quaternion_is_xyzw_and_angles_in_degrees(tmp_path):
@@ -97,15 +98,15 @@ def test_attitude_quaternion_is_xyzw_and_angles_in_degrees(tmp_path):
     assert s["attitude/seed/pose"] == 5 and s["attitude/seed/pose/up"] == 5
     assert s["attitude/seed/pose/box"] == 0  # static body
     assert s["attitude/mahony/pose"] == 3
-    for name in ("roll", "pitch", "axz", "ayz"):
-        assert s[f"attitude/seed/angles/{name}"] == 5
+    assert s["attitude/seed/angles"] == 5
+    assert rrd.column(path, "attitude/seed/angles", "SeriesLines:names", static=True) == \
+        [["roll", "pitch", "axz", "ayz"]]
     q = np.array(rrd.column(path, "attitude/seed/pose", "Transform3D:quaternion"))[:, 0, :]
     w, x, y, z = att["q"][1]
     assert np.allclose(q, [x, y, z, w], atol=1e-6)
     assert abs(w) > 0.9 and not np.isclose(w, x)  # the check tells the orders apart
-    roll = rrd.column(path, "attitude/seed/angles/roll", "Scalars:scalars")
-    pitch = rrd.column(path, "attitude/seed/angles/pitch", "Scalars:scalars")
-    assert np.allclose(roll, 10.0) and np.allclose(pitch, -20.0)
+    angles = np.array(rrd.column(path, "attitude/seed/angles", "Scalars:scalars"))
+    assert np.allclose(angles[:, 0], 10.0) and np.allclose(angles[:, 1], -20.0)
 
 
 def test_truth_pose_up_and_angles(tmp_path):
@@ -115,8 +116,8 @@ def test_truth_pose_up_and_angles(tmp_path):
     path = _record(tmp_path, lambda m: m.truth(tr))
     s = rrd.summary(path)
     assert s["truth/pose"] == 4 and s["truth/pose/up"] == 4 and s["truth/pose/box"] == 0
-    assert np.allclose(rrd.column(path, "truth/angles/roll", "Scalars:scalars"), np.degrees(0.3))
-    assert np.allclose(rrd.column(path, "truth/angles/pitch", "Scalars:scalars"), np.degrees(0.1))
+    angles = np.array(rrd.column(path, "truth/angles", "Scalars:scalars"))
+    assert np.allclose(angles, np.degrees([0.3, 0.1]))
     q = np.array(rrd.column(path, "truth/pose", "Transform3D:quaternion"))[:, 0, :]
     assert np.allclose(q, quat_xyzw(tr["q"]), atol=1e-6)
 
@@ -133,19 +134,19 @@ def test_status_text_and_latency(tmp_path):
     path = _record(tmp_path, fill)
     s = rrd.summary(path)
     assert s["status/fuse"] == 1 and s["status/acquire"] == 1
-    assert s["status/fuse/latency_ms/p50"] == 1 and s["status/fuse/latency_ms/p99"] == 1
-    assert "status/acquire/latency_ms/p50" not in s
+    assert s["status/fuse/latency_ms"] == 1
+    assert "status/acquire/latency_ms" not in s
     (text,) = rrd.column(path, "status/fuse", "TextLog:text")
     assert text == [format_status(report)]
     assert "attitude_samples=300 (100/s)" in text[0] and "p99 4.00 ms" in text[0]
     assert rrd.column(path, "status/fuse", "TextLog:level") == [["WARN"]]  # it reported a drop
-    assert rrd.column(path, "status/fuse/latency_ms/p99", "Scalars:scalars") == [[4.0]]
+    assert rrd.column(path, "status/fuse/latency_ms", "Scalars:scalars") == [[1.5, 4.0]]
 
 
 def test_timelines(tmp_path):
     raw = _header(empty(Kind.RAW, 3))
     path = _record(tmp_path, lambda m: m.raw(raw))
-    chunk = next(c for c in rr.chunk.RrdReader(path).stream() if c.entity_path == "/raw/AdcRx")
+    chunk = next(c for c in rr.chunk.RrdReader(path).stream() if c.entity_path == "/raw")
     assert set(chunk.timeline_names) == {"sensor_time", "host_time"}
     batch = chunk.to_record_batch()
     assert [t.value for t in batch.column("sensor_time")] == [0, 10_000_000, 20_000_000]

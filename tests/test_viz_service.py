@@ -86,11 +86,11 @@ def test_save_mode_writes_every_stream_and_counts_bad_payloads(rendezvous, tmp_p
     assert "dropped (decode" in err
     assert rrd.is_complete(path)
     summary = rrd.summary(path)
-    assert summary["raw/AdcRx"] == 20 and "raw/AdcGyroZ" not in summary
-    assert summary["calibrated/acc/z"] == 20 and "calibrated/gyro/z" not in summary
-    assert summary["attitude/seed/pose"] == 20 and summary["attitude/seed/angles/roll"] == 20
-    assert summary["truth/pose"] == 20 and summary["truth/angles/pitch"] == 20
-    assert summary["status/fuse"] >= 1 and summary["status/fuse/latency_ms/p99"] >= 1
+    assert summary["raw"] == 20 and summary["calibrated/acc"] == 20 and summary["calibrated/gyro"] == 20
+    assert rrd.column(path, "calibrated/gyro", "SeriesLines:names", static=True) == [["x", "y"]]  # no gyro z
+    assert summary["attitude/seed/pose"] == 20 and summary["attitude/seed/angles"] == 20
+    assert summary["truth/pose"] == 20 and summary["truth/angles"] == 20
+    assert summary["status/fuse"] >= 1 and summary["status/fuse/latency_ms"] >= 1
     assert summary.get("status/viz", 0) >= 1  # its own health, too
 
 
@@ -185,7 +185,7 @@ def test_a_foreign_attitude_stream_is_drawn_and_a_killed_service_marked_gone(ren
         rc, _, err = stop_service(viz, timeout=10)
     assert rc == 0, err[-3000:]
     summary = rrd.summary(path)
-    assert summary["attitude/theirs/pose"] == 40 and summary["attitude/theirs/angles/roll"] == 40
+    assert summary["attitude/theirs/pose"] == 40 and summary["attitude/theirs/angles"] == 40
     texts = [t[0] for t in rrd.column(path, "status/theirs", "TextLog:text")]
     gone = [i for i, t in enumerate(texts) if t.startswith("theirs gone: its liveliness token is withdrawn")]
     assert gone, texts

@@ -46,7 +46,7 @@ PASSED_ON = {
                 "input", "streams", "topic", "speed", "loop", "start", "end", "window"),
     "calibrate": ("profile", "profile_option", "calibration", "calibration_dir", "skip_zero_rate"),
     "fuse": ("algorithm", "param"),
-    "viz": ("web_port", "grpc_port"),
+    "viz": ("web_port", "grpc_port", "foxglove_port", "display_rate", "rrd_rate", "viewer_history", "plot_window"),
     "record": ("compression", "max_duration", "max_size"),
 }
 DEFAULT_ZENOH_PORT = 7447

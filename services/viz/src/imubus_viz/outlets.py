@@ -10,7 +10,7 @@ import numpy as np
 
 from . import display
 
-LIVE_GATHER_S = 0.1  # the live view: ten updates a second, each stream one chunk per update
+LIVE_GATHER_S = 0.5  # the live view: two updates a second, each stream one chunk per update (a viewer's cost is per chunk)
 FILE_GATHER_S = 2.0  # the .rrd: few, large chunks (rrd stats calls them optimized); a crash loses at most this
 
 

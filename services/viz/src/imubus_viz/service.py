@@ -35,7 +35,7 @@ DEFAULT_WEB_PORT = 9090
 DEFAULT_FOXGLOVE_PORT = 8765
 DEFAULT_CONNECT = f"rerun+http://127.0.0.1:{DEFAULT_GRPC_PORT}/proxy"
 DEFAULT_DISPLAY_RATE_HZ = 30.0
-DEFAULT_VIEWER_HISTORY = "300s"
+DEFAULT_VIEWER_HISTORY = "60s"
 FLUSH_TIMEOUT_S = 2.0
 _KINDS = {"raw": messages.Kind.RAW, "calibrated": messages.Kind.CALIBRATED,
           "attitude": messages.Kind.ATTITUDE, "truth": messages.Kind.TRUTH}
@@ -104,27 +104,32 @@ def history_bytes_per_s(display_rate_hz: float) -> int:
     return int(_HISTORY_BYTES_PER_S_AT_30HZ * max(rate, 1.0) / 30.0)
 
 
-def history(text: str) -> str | float:
-    """An argparse type: a memory size as rerun reads it ('256MB', '10%'), or a duration in seconds (float)."""
+def history(text: str) -> str:
+    """An argparse type: a memory size as rerun reads it ('256MB', '10%') or a duration ('60s'), normalised."""
     t = text.strip()
-    m = re.fullmatch(r"(\d+(?:\.\d+)?)\s*(s|min|h)", t)
-    if m:
-        seconds = float(m.group(1)) * _DURATION_UNITS[m.group(2)]
+    if history_seconds(t) is not None:
+        seconds = history_seconds(t)
         if seconds <= 0:
             raise argparse.ArgumentTypeError(f"a history must be longer than 0 s, got {text!r}")
-        return seconds
+        return f"{seconds:g}s"
     if _SIZE.match(t):
         return t.replace(" ", "")
     raise argparse.ArgumentTypeError(f"{text!r} is neither a memory size (256MB, 1GiB, 10%) nor a duration "
                                      "(60s, 10min, 1h)")
 
 
+def history_seconds(text: str) -> float | None:
+    """The seconds of a duration ('60s', '10min', '1h'); None if text is not one."""
+    m = re.fullmatch(r"(\d+(?:\.\d+)?)\s*(s|min|h)", text.strip())
+    return float(m.group(1)) * _DURATION_UNITS[m.group(2)] if m else None
+
+
 def server_memory_limit(args) -> str:
     """--viewer-history as the memory size rerun's server takes."""
-    h = args.viewer_history
-    if isinstance(h, str):
-        return h
-    return f"{max(1, round(h * history_bytes_per_s(args.display_rate) / 1e6))}MB"
+    seconds = history_seconds(args.viewer_history)
+    if seconds is None:
+        return args.viewer_history
+    return f"{max(1, round(seconds * history_bytes_per_s(args.display_rate) / 1e6))}MB"
 
 
 def has_display(env=os.environ) -> bool:

@@ -1,18 +1,19 @@
 """Decoded imubus batches and status reports -> rerun, one send_columns call per entity per batch.
 
 Timelines: "sensor_time" (duration, from t_sensor_ns) and "host_time" (timestamp, from t_host_ns).
-Entities:
-    raw/<channel>                         ADC counts (counts[5] skipped when GYRO_Z_ABSENT)
-    calibrated/acc/{x,y,z}                m/s²
-    calibrated/gyro/{x,y,z}               rad/s (z skipped when GYRO_Z_ABSENT)
+Entities (a plot entity holds one named series per column: the viewer's cost is per chunk, and one
+entity per sensor sends a third of the chunks one entity per axis would):
+    raw                                   ADC counts, series AdcRx..AdcGyroZ (AdcGyroZ skipped when GYRO_Z_ABSENT)
+    calibrated/acc                        m/s², series x, y, z
+    calibrated/gyro                       rad/s, series x, y, z (z skipped when GYRO_Z_ABSENT)
     attitude/<algorithm>/pose             Transform3D, quaternion x,y,z,w (w,x,y,z on the bus)
     attitude/<algorithm>/pose/box         Boxes3D (static), the sensor body
     attitude/<algorithm>/pose/up          Arrows3D, the estimated up direction in the sensor frame
-    attitude/<algorithm>/angles/{roll,pitch,axz,ayz}   degrees
-    truth/pose, truth/pose/box, truth/pose/up, truth/angles/{roll,pitch}   likewise
+    attitude/<algorithm>/angles           degrees, series roll, pitch, axz, ayz
+    truth/pose, truth/pose/box, truth/pose/up, truth/angles (roll, pitch)   likewise
     status/<service>                      TextLog, one line per report, and one when its liveliness token
                                           comes or goes (gone: it is no longer there, whatever it last reported)
-    status/<service>/latency_ms/{p50,p99} end-to-end latency, ms
+    status/<service>/latency_ms           end-to-end latency, ms, series p50, p99
 """
 
 import math
@@ -54,6 +55,7 @@ class RerunMapper:
         self._last_sensor_ns: int | None = None
         self.alive: dict[str, bool] = {}  # service -> its liveliness token is declared
         self._last_state: dict[str, str] = {}  # service -> the state its latest report said
+        self._named: dict[str, tuple[str, ...]] = {}  # plot entity -> the series names logged for it
 
     # -- helpers --------------------------------------------------------------------------------
     def _indexes(self, batch: np.ndarray) -> list[rr.TimeColumn]:
@@ -62,8 +64,14 @@ class RerunMapper:
         return [rr.TimeColumn("sensor_time", duration=t_sensor.astype("timedelta64[ns]")),
                 rr.TimeColumn("host_time", timestamp=batch["t_host_ns"].astype(np.int64).astype("datetime64[ns]"))]
 
-    def _scalars(self, path: str, index: list, values: np.ndarray) -> None:
-        self.rec.send_columns(path, indexes=index, columns=rr.Scalars.columns(scalars=np.asarray(values, float)))
+    def _scalars(self, path: str, index: list, values, names: tuple[str, ...]) -> None:
+        """One row of len(names) scalars per index entry, as named series of one entity."""
+        values = np.asarray(values, float).reshape(-1, len(names))
+        if self._named.get(path) != names:
+            self._named[path] = names
+            self.rec.log(path, rr.SeriesLines(names=list(names)), static=True)
+        self.rec.send_columns(path, indexes=index,
+                              columns=rr.Scalars.columns(scalars=values.ravel()).partition([len(names)] * len(values)))
 
     def _pose(self, root: str, index: list, q_wxyz: np.ndarray, up: np.ndarray) -> None:
         self.rec.send_columns(f"{root}/pose", indexes=index, columns=rr.Transform3D.columns(quaternion=quat_xyzw(q_wxyz)))
@@ -82,8 +90,7 @@ class RerunMapper:
             return 0
         index = self._indexes(batch)
         channels = 5 if _z_absent(batch) else 6
-        for i in range(channels):
-            self._scalars(f"{RAW}/{RAW_CHANNELS[i]}", index, batch["counts"][:, i])
+        self._scalars(RAW, index, batch["counts"][:, :channels], RAW_CHANNELS[:channels])
         return len(batch)
 
     def calibrated(self, batch: np.ndarray) -> int:
@@ -91,10 +98,9 @@ class RerunMapper:
         if not len(batch):
             return 0
         index = self._indexes(batch)
-        for i, axis in enumerate(AXES):
-            self._scalars(f"{CALIBRATED}/{ACC}/{axis}", index, batch["acc"][:, i])
-        for i, axis in enumerate(AXES[:2] if _z_absent(batch) else AXES):
-            self._scalars(f"{CALIBRATED}/{GYRO}/{axis}", index, batch["gyro"][:, i])
+        self._scalars(f"{CALIBRATED}/{ACC}", index, batch["acc"], AXES)
+        gyro_axes = AXES[:2] if _z_absent(batch) else AXES
+        self._scalars(f"{CALIBRATED}/{GYRO}", index, batch["gyro"][:, :len(gyro_axes)], gyro_axes)
         return len(batch)
 
     def attitude(self, algorithm: str, batch: np.ndarray) -> tuple[int, int]:
@@ -110,8 +116,8 @@ class RerunMapper:
             self._body(root, algorithm, color, rr.components.FillMode.Solid)
         index = self._indexes(batch)
         self._pose(root, index, batch["q"], batch["rest"])
-        for name in ("roll", "pitch", "axz", "ayz"):
-            self._scalars(f"{root}/angles/{name}", index, np.degrees(batch[name]))
+        names = ("roll", "pitch", "axz", "ayz")
+        self._scalars(f"{root}/angles", index, np.degrees(np.stack([batch[n] for n in names], axis=1)), names)
         return len(batch), skipped
 
     def truth(self, batch: np.ndarray) -> tuple[int, int]:
@@ -127,8 +133,7 @@ class RerunMapper:
         index = self._indexes(batch)
         self._pose(TRUTH, index, batch["q"], batch["up"])
         roll, pitch = frames.roll_pitch_from_up(batch["up"])
-        self._scalars(f"{TRUTH}/angles/roll", index, np.degrees(roll))
-        self._scalars(f"{TRUTH}/angles/pitch", index, np.degrees(pitch))
+        self._scalars(f"{TRUTH}/angles", index, np.degrees(np.stack([roll, pitch], axis=1)), ("roll", "pitch"))
         return len(batch), skipped
 
     def _status_index(self, t_ns) -> list:
@@ -174,10 +179,9 @@ class RerunMapper:
                               columns=rr.TextLog.columns(text=[text], level=[level]))
         latency = report.get("latency_ms")
         if isinstance(latency, dict):
-            for q in ("p50", "p99"):
-                v = latency.get(q)
-                if isinstance(v, (int, float)) and math.isfinite(v):
-                    self._scalars(f"{STATUS}/{service}/latency_ms/{q}", index, [v])
+            values = [latency.get(q) for q in ("p50", "p99")]
+            if all(isinstance(v, (int, float)) and math.isfinite(v) for v in values):
+                self._scalars(f"{STATUS}/{service}/latency_ms", index, [values], ("p50", "p99"))
 
 
 def format_status(report: dict) -> str:
