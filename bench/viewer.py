@@ -4,7 +4,7 @@
 
 Runs `imubus up --source sim --viz web` at --rate on free ports (with the Python given by --python, so
 another checkout's imubus can be measured the same way). A headless viewer (`rerun URL --save FILE`,
-the CLI shipped with rerun-sdk) connects at once and stays for the whole run: the growth of its file is
+the CLI shipped with rerun-sdk) connects at once and stays for the window: the growth of its file is
 what the server sends a viewer, and its chunks are counted from the file afterwards. viz's CPU is its
 user + system time over the window (from /proc), its memory its resident set, which includes the rerun
 gRPC server and the history it keeps for late viewers (it runs inside viz). --soak SECONDS keeps the
@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
+sys.path.append(str(HERE))  # for cdp.py, after the installed packages
 
 
 def free_port() -> int:
@@ -140,6 +140,8 @@ def main(argv=None) -> int:
         t0_ns, size0, cpu0, wall0 = time.time_ns(), first.stat().st_size, cpu_s(viz), time.monotonic()
         time.sleep(args.seconds)
         t1_ns, size1, cpu1, wall1 = time.time_ns(), first.stat().st_size, cpu_s(viz), time.monotonic()
+        viewers[0].send_signal(signal.SIGINT)  # a finished file reads whole
+        viewers[0].wait(timeout=20)
         chunks = [c for c in chunk_times(first) if t0_ns <= c[0] < t1_ns]
         span = wall1 - wall0
         print(f"rate {args.rate:g} Hz, window {span:.0f} s: to a viewer {(size1 - size0) / span / 1000:.1f} kB/s, "
@@ -175,7 +177,8 @@ def main(argv=None) -> int:
         if browser is not None:
             browser.close()
         for v in viewers:
-            v.send_signal(signal.SIGINT)
+            if v.poll() is None:
+                v.send_signal(signal.SIGINT)
         up.send_signal(signal.SIGINT)
         for proc in [*viewers, up]:
             try:

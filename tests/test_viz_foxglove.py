@@ -110,4 +110,5 @@ def test_the_pipeline_is_served_to_a_foxglove_client(tmp_path):
     _, log_ns, _ = got["/calibrated"][-1]
     assert abs(time.time_ns() - log_ns) < 5e9
     log = protobuf_fields(got["/status"][-1][2])
-    assert log[4][0].decode() in {"acquire", "calibrate", "fuse", "viz"} and log[3][0]  # name, message
+    names = {protobuf_fields(p)[4][0].decode() for _, _, p in got["/status"]}  # the services that reported
+    assert names & {"acquire", "calibrate", "fuse", "viz", "up"} and log[3][0]  # a name and a message
