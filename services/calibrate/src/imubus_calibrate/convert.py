@@ -34,33 +34,53 @@ class Conversion:
         self.profile = p  # the profile with the calibration's gyro wiring and zero levels
         self._acc_slots = list(p.acc_slots)
         self._gyro_slots = list(p.gyro_slots)
+        self._channels = self._acc_slots + self._gyro_slots  # acc x, y, z, then the gyro channels
         self._analog = p.kind == "analog"
-        self._acc_zero, self._acc_per_g = np.array(p.acc_zero), np.array(p.acc_per_g)
-        self._gyro_zero, self._gyro_per_dps = np.array(p.gyro_zero), np.array(p.gyro_per_dps)
-        self._invert = np.array(p.gyro_invert, dtype=float)
+        n_gyro = len(self._gyro_slots)
+        # Each channel's datasheet reading (g, deg/s): invert * (count * vref / full_scale - zero) / per_unit
+        # (the seed's formulas 2 and 3, in its order of operations); digital: invert * (count - zero) / per_unit.
+        self._vref, self._full_scale = (float(p.vref), float(p.full_scale)) if self._analog else (1.0, 1.0)
+        self._zero = np.array(p.acc_zero + tuple(p.gyro_zero), dtype=float)
+        self._per_unit = np.array(p.acc_per_g + tuple(p.gyro_per_dps), dtype=float)
+        self._invert = np.concatenate([np.ones(3), np.array(p.gyro_invert, dtype=float)])
+        # Saturation: a reading beyond the range, or a count at an end stop, flags its sensor.
+        inf = np.inf
+        self._limit = np.array([p.range_g or inf] * 3 + [p.range_dps or inf] * n_gyro)
+        self._sensor_flag = np.array([messages.ACC_SATURATED] * 3 + [messages.GYRO_SATURATED] * n_gyro,
+                                     dtype=np.uint32)
+        # Readings -> sensor-frame SI (acc m/s², gyro rad/s): si = reading @ to_si + si_offset, with
+        # the calibration's accel correction matrix @ (r - offset) folded in.
+        accel = calibration.accel if calibration is not None else None
+        self._offset = np.array(accel.offset_g, dtype=float) if accel else None
+        self._matrix = np.array(accel.matrix, dtype=float) if accel else None
+        acc_matrix = np.eye(3) if accel is None else self._matrix
+        acc_offset = np.zeros(3) if accel is None else self._offset
+        self._to_si = np.zeros((3 + n_gyro, 6))
+        self._to_si[:3, :3] = acc_matrix.T * STANDARD_GRAVITY
+        self._si_offset = np.zeros(6)  # adding it also turns a -0.0 (a negated zero) into 0.0
+        self._si_offset[:3] = -(acc_offset @ acc_matrix.T) * STANDARD_GRAVITY
         # Body axis and sign of each gyro channel: body[:, axis[i]] = sign[i] * rate[:, i].
         self._axis = [AXES.index(a[1]) for a in p.gyro_axes]
-        self._sign = np.array([1.0 if a[0] == "+" else -1.0 for a in p.gyro_axes])
+        for i, (axis, a) in enumerate(zip(self._axis, p.gyro_axes)):
+            self._to_si[3 + i, 3 + axis] = (1.0 if a[0] == "+" else -1.0) * DEG
         self.has_z = 2 in self._axis
-        accel = calibration.accel if calibration is not None else None
-        self._offset = np.array(accel.offset_g) if accel else None
-        self._matrix = np.array(accel.matrix) if accel else None
 
     @property
     def calibration_id(self) -> int:
         """calibration_id of the samples: the calibration's bus_id, 0 for the profile alone."""
         return self.calibration.bus_id if self.calibration is not None else 0
 
-    def _raw(self, counts, slots) -> np.ndarray:
-        """Raw readings of the given slots: volts (analog) or counts (digital), float."""
-        c = np.asarray(counts)[..., slots].astype(float)
-        if not self._analog:
-            return c
-        return c * self.profile.vref / self.profile.full_scale  # the seed's order of operations
+    def readings(self, counts) -> np.ndarray:
+        """(n, 3 + channels) datasheet readings: acc x, y, z in g (no accel correction), then each gyro
+        channel's rate in deg/s (its invert applied), in profile.gyro_slots order."""
+        return self._readings(np.asarray(counts)[..., self._channels])
+
+    def _readings(self, channel_counts: np.ndarray) -> np.ndarray:
+        return self._invert * ((channel_counts * self._vref / self._full_scale - self._zero) / self._per_unit)
 
     def acc_datasheet_g(self, counts) -> np.ndarray:
         """(n, 3) acceleration in g from the profile's values alone (no accel correction)."""
-        return (self._raw(counts, self._acc_slots) - self._acc_zero) / self._acc_per_g
+        return self.readings(counts)[..., :3]
 
     def acc_g(self, counts) -> np.ndarray:
         """(n, 3) acceleration in g, with the calibration's correction matrix @ (r - offset) if any."""
@@ -71,44 +91,41 @@ class Conversion:
 
     def gyro_raw(self, counts) -> np.ndarray:
         """(n, channels) gyro readings in raw units (V or counts), in profile.gyro_slots order."""
-        return self._raw(counts, self._gyro_slots)
+        c = np.asarray(counts)[..., self._gyro_slots].astype(float)
+        if not self._analog:
+            return c
+        return c * self.profile.vref / self.profile.full_scale  # the seed's order of operations
 
     def gyro_dps_per_slot(self, counts) -> np.ndarray:
         """(n, channels) rate of each gyro channel, deg/s: invert * (raw - zero) / per_dps.
 
         seed_2axis: columns RateAxz, RateAyz (the seed's formula 3).
         """
-        return self._invert * (self.gyro_raw(counts) - self._gyro_zero) / self._gyro_per_dps
+        return self.readings(counts)[..., 3:]
 
     def body_rates(self, counts) -> np.ndarray:
         """(n, 3) sensor-frame angular rate (wx, wy, wz), rad/s; an axis without a channel reads 0."""
-        return self.body_from_slots(self.gyro_dps_per_slot(counts))
+        return self._si(self.readings(counts))[..., 3:]
 
     def body_from_slots(self, rates_dps) -> np.ndarray:
         """Per-channel rates (n, channels) deg/s -> sensor-frame rates (n, 3) rad/s."""
-        rates = np.asarray(rates_dps, dtype=float) * DEG
-        body = np.zeros(rates.shape[:-1] + (3,))
-        for i, axis in enumerate(self._axis):
-            body[..., axis] = self._sign[i] * rates[..., i]
-        return body + 0.0  # turns the -0.0 of a negated zero rate into 0.0
+        rates = np.asarray(rates_dps, dtype=float)
+        return rates @ self._to_si[3:, 3:] + 0.0  # + 0.0 turns the -0.0 of a negated zero rate into 0.0
+
+    def _si(self, readings: np.ndarray) -> np.ndarray:
+        """(n, 6) sensor-frame acc m/s² and gyro rad/s from the readings."""
+        return readings @ self._to_si + self._si_offset
 
     def saturation_flags(self, counts) -> np.ndarray:
         """ACC_SATURATED / GYRO_SATURATED per sample (u32, n): a count at an end stop or a reading over range."""
-        counts = np.asarray(counts)
-        p = self.profile
+        return self._saturation(np.asarray(counts)[..., self._channels], self.readings(counts))
 
-        def flagged(slots, values, limit):
-            hit = np.zeros(counts.shape[:-1], dtype=bool)
-            if p.end_stops is not None:
-                c = counts[..., slots]
-                hit |= np.any((c <= p.end_stops[0]) | (c >= p.end_stops[1]), axis=-1)
-            if limit is not None:
-                hit |= np.any(np.abs(values) > limit, axis=-1)
-            return hit
-
-        acc = flagged(self._acc_slots, self.acc_datasheet_g(counts), p.range_g)
-        gyro = flagged(self._gyro_slots, self.gyro_dps_per_slot(counts), p.range_dps)
-        return (np.where(acc, messages.ACC_SATURATED, 0) | np.where(gyro, messages.GYRO_SATURATED, 0)).astype(np.uint32)
+    def _saturation(self, channel_counts: np.ndarray, readings: np.ndarray) -> np.ndarray:
+        over = np.abs(readings) > self._limit
+        stops = self.profile.end_stops
+        if stops is not None:
+            over |= (channel_counts <= stops[0]) | (channel_counts >= stops[1])
+        return np.bitwise_or.reduce(over * self._sensor_flag, axis=-1).astype(np.uint32)
 
     def calibrate_batch(self, raw: np.ndarray, bias_rad_s=None, extra_flags: int = 0,
                         calibration_id: int | None = None) -> np.ndarray:
@@ -118,19 +135,18 @@ class Conversion:
         (no z channel), saturation flags and extra_flags are added; bias_rad_s (3,) is subtracted
         from the gyro. calibration_id defaults to self.calibration_id.
         """
-        out = messages.empty(messages.Kind.CALIBRATED, len(raw))
+        out = np.empty(len(raw), dtype=messages.CALIBRATED)
         for name in ("seq", "t_sensor_ns", "t_host_ns"):
             out[name] = raw[name]
-        counts = raw["counts"]
-        out["acc"] = self.acc_g(counts) * STANDARD_GRAVITY
-        gyro = self.body_rates(counts)
+        counts = raw["counts"][:, self._channels]
+        readings = self._readings(counts)
+        si = self._si(readings)
         if bias_rad_s is not None:
-            gyro = gyro - np.asarray(bias_rad_s, dtype=float)
-            if not self.has_z:
-                gyro[..., 2] = 0.0  # an absent axis stays 0 whatever the bias says
-        out["gyro"] = gyro
+            bias = np.asarray(bias_rad_s, dtype=float)
+            si[:, 3:] -= bias if self.has_z else bias * (1.0, 1.0, 0.0)  # an absent axis stays 0
+        out["acc"], out["gyro"] = si[:, :3], si[:, 3:]
         z_absent = 0 if self.has_z else messages.GYRO_Z_ABSENT
-        out["flags"] = raw["flags"] | self.saturation_flags(counts) | np.uint32(z_absent | extra_flags)
+        out["flags"] = raw["flags"] | self._saturation(counts, readings) | np.uint32(z_absent | extra_flags)
         out["calibration_id"] = self.calibration_id if calibration_id is None else calibration_id
         return out
 
