@@ -15,6 +15,7 @@ class Seen:
     restart: np.ndarray
     missing: int  # samples missing before this batch's samples
     restarts: int  # restarts in this batch (a stream's very first sample is its start, not one)
+    in_order: bool = False  # every sample follows the one before it by one: nothing to flag
 
 
 class SeqWatch:
@@ -30,9 +31,13 @@ class SeqWatch:
 
     def observe(self, seq: np.ndarray, flags: np.ndarray) -> Seen:
         """What one batch's seq (u8) and flags (u4) show."""
+        n = len(seq)
+        if not n:
+            return Seen(np.zeros(0, bool), np.zeros(0, bool), 0, 0, True)
+        if self._follows_on(seq, flags):  # the usual batch: checked in a few scalar steps
+            self.last = int(seq[-1])
+            return Seen(np.zeros(n, bool), np.zeros(n, bool), 0, 0, True)
         seq = np.asarray(seq).astype(np.int64)
-        if not len(seq):
-            return Seen(np.zeros(0, bool), np.zeros(0, bool), 0, 0)
         prev = np.empty_like(seq)
         prev[1:] = seq[:-1]
         prev[0] = seq[0] - 1 if self.last is None else self.last
@@ -44,10 +49,21 @@ class SeqWatch:
         self.last = int(seq[-1])
         return seen
 
+    def _follows_on(self, seq: np.ndarray, flags: np.ndarray) -> bool:
+        """Whether seq goes on by one from the last sample seen, one by one, with no RESTART flag."""
+        n = len(seq)
+        if self.last is None or int(seq[-1]) - self.last != n:
+            return False
+        if n == 1:
+            return not int(flags[0]) & RESTART
+        return bool((np.diff(seq.astype(np.int64)) == 1).all()) and not np.bitwise_or.reduce(flags) & RESTART
+
     def follow(self, batch: np.ndarray) -> Seen:
         """observe() a decoded batch and flag what it showed (GAP after a hole, RESTART where seq went
         back unannounced), so that this stage and the later ones act on it."""
         seen = self.observe(batch["seq"], batch["flags"])
+        if seen.in_order:
+            return seen
         batch["flags"][seen.after_hole] |= GAP
         batch["flags"][seen.restart] |= RESTART
         return seen
