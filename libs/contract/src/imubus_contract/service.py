@@ -12,6 +12,7 @@ import sys
 import threading
 import time
 from collections import Counter, deque
+from collections.abc import Callable
 
 import numpy as np
 import zenoh
@@ -21,6 +22,7 @@ from . import keys, session, stopping
 DEFAULT_DEVICE = "imu0"
 STATUS_KEY_ENV = "IMUBUS_STATUS_KEY"  # hex; a supervisor's secret that its children sign their status with
 _LOG_EVERY_S = 5.0  # repeated errors of one reason are logged at most this often
+_LATENCY_BATCHES = 4096  # the latency figures of a status cover at most this many latest batches
 
 
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -128,11 +130,14 @@ class Service:
         self.log = setup_logging(name, args.log_level)
         self.counters: Counter[str] = Counter()
         self.state = "starting"
-        self.detail: dict = {}
+        # The status detail: a dict, or a function that builds it when a status is published (so a
+        # service does not rebuild it for every message).
+        self.detail: dict | Callable[[], dict] = {}
         self.stop_event = threading.Event()
         self.session: zenoh.Session | None = None
         self._lock = threading.Lock()
-        self._latency_ms: deque[float] = deque(maxlen=4096)
+        # (arrival ns, the batch's t_host_ns): turned into latencies only when a status is published.
+        self._latency: deque[tuple[int, np.ndarray]] = deque(maxlen=_LATENCY_BATCHES)
         self._last_logged: dict[str, float] = {}
         self._started = time.monotonic()
         self._prev = (self._started, Counter())
@@ -207,25 +212,27 @@ class Service:
             self.count("input_restarts", seen.restarts)
 
     def observe_latency(self, t_host_ns: np.ndarray) -> None:
-        """Record end-to-end latency (ms) from the samples' host receive times to now."""
-        now = time.time_ns()
+        """Record end-to-end latency from the samples' host receive times (ns) to now; ms in the status."""
         with self._lock:
-            self._latency_ms.extend(((now - np.asarray(t_host_ns, dtype=np.int64)) / 1e6).tolist())
+            self._latency.append((time.time_ns(), t_host_ns))
 
     def status(self) -> dict:
         """The current status report as a dict."""
         with self._lock:
-            lat = np.array(self._latency_ms)
-            self._latency_ms.clear()
+            batches = list(self._latency)
+            self._latency.clear()
             counters = dict(self.counters)
         now, (then, before) = time.monotonic(), self._prev
         self._prev = (now, Counter(counters))
         rates = {k: round((v - before[k]) / max(now - then, 1e-9), 2) for k, v in counters.items()}
+        # Built after the counters are read: what it says about the samples counted is already in.
+        detail = self.detail() if callable(self.detail) else self.detail
         report = {
             "service": self.name, "device": self.device, "pid": os.getpid(), "state": self.state,
             "uptime_s": round(time.monotonic() - self._started, 3), "time_ns": time.time_ns(),
-            "counters": counters, "rates_hz": rates, "detail": self.detail,
+            "counters": counters, "rates_hz": rates, "detail": detail,
         }
+        lat = np.concatenate([arrived - np.asarray(t, dtype=np.int64) for arrived, t in batches] or [[]]) / 1e6
         if lat.size:
             report["latency_ms"] = {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
                                     "n": int(lat.size)}

@@ -78,7 +78,7 @@ class LiveCalibration:
             log.warning("zero-rate measurement skipped: using the %s", self._zero_source())
         if self.tracker is None:
             log.info("bias tracking off")
-        self._update_detail()
+        svc.detail = self.detail  # built when a status is published
 
     # -- the stream ---------------------------------------------------------------------------------
     def process(self, raw: np.ndarray) -> np.ndarray:
@@ -99,7 +99,6 @@ class LiveCalibration:
                 else:
                     out["gyro"] = self.tracker.update(out["t_sensor_ns"] / 1e9, out["gyro"], out["acc"])
                     self._log_bias_state()
-            self._update_detail()
         return out
 
     # -- zero rate ----------------------------------------------------------------------------------
@@ -108,7 +107,6 @@ class LiveCalibration:
         with self._lock:
             if start and self.zero_rate_state != "measuring":
                 self._start_measurement("requested over " + keys.calibration_zero_rate(self.svc.device))
-                self._update_detail()
             return self._zero_rate_reply()
 
     def _zero_rate_reply(self) -> dict:
@@ -225,7 +223,12 @@ class LiveCalibration:
                 "bias_tracking": self.bias_tracking_state(),
             }
 
-    def _update_detail(self) -> None:
+    def detail(self) -> dict:
+        """The status detail: the calibration, zero rate and bias tracking in force."""
+        with self._lock:
+            return self._detail()
+
+    def _detail(self) -> dict:
         p, cal = self.conversion.profile, self.calibration
         labels = channel_labels(p)
         detail = {
@@ -248,7 +251,7 @@ class LiveCalibration:
             detail["bias_rest_s"] = round(self.tracker.rest_time_s, 2)
             if self.tracker.reason:
                 detail["bias_reason"] = self.tracker.reason
-        self.svc.detail = detail  # replaced whole: the status thread may be serialising the old one
+        return detail
 
 
 def _reply_json(query: zenoh.Query, key: str, body: dict) -> None:
