@@ -1,17 +1,19 @@
 """Run a filter over a batch of samples and fill ATTITUDE records from its outputs (pure, no I/O)."""
 
 import dataclasses
+import math
 from dataclasses import dataclass
 
 import numpy as np
-from imubus_contract import frames, messages
+from imubus_contract import messages
 from imubus_contract.messages import (ACC_SATURATED, GAP, GYRO_SATURATED, GYRO_Z_ABSENT, HAS_BIAS,
                                       INPUT_REJECTED, RESTART, ZERO_RATE_UNCALIBRATED)
 
 from .filters.base import Filter
+from .filters.geometry import kernel
 
 # Input flags that still describe the attitude computed from the sample, so they are passed on.
-PASSED_ON = GAP | RESTART | ZERO_RATE_UNCALIBRATED | ACC_SATURATED | GYRO_SATURATED | GYRO_Z_ABSENT
+PASSED_ON = np.uint32(GAP | RESTART | ZERO_RATE_UNCALIBRATED | ACC_SATURATED | GYRO_SATURATED | GYRO_Z_ABSENT)
 
 
 @dataclass
@@ -55,14 +57,12 @@ class Runner:
         n = len(t)
         starts = set()
         if in_flags is not None:
-            starts |= set(np.flatnonzero(np.asarray(in_flags) & RESTART).tolist())
+            starts |= set(_flagged(np.asarray(in_flags, dtype=np.uint32), RESTART).tolist())
             self.stream_restarts += len(starts - {0} if self._t_last is None else starts)
         if calibration_id is not None and n:
-            ids = np.asarray(calibration_id)
-            changes = set((np.flatnonzero(ids[1:] != ids[:-1]) + 1).tolist())
-            if self._calibration is not None and ids[0] != self._calibration:
-                changes.add(0)
-            self._calibration = ids[-1]
+            ids = np.asarray(calibration_id, dtype=np.int64)
+            changes = set(_changes(ids, ids[0] if self._calibration is None else self._calibration).tolist())
+            self._calibration = int(ids[-1])
             self.restarts += len(changes)
             starts |= changes
         if not starts:
@@ -78,35 +78,69 @@ class Runner:
         return Result(*(np.concatenate([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(Result)))
 
     def _segment(self, t, gyro, acc, in_flags) -> Result:
-        """run() over samples of one calibration."""
+        """run() over samples of one calibration: the filter's run_batch (update() per sample, at compiled
+        speed), given dt since the previous sample and which readings to trust."""
         t = np.asarray(t)
-        scale = 1e-9 if np.issubdtype(t.dtype, np.integer) else 1.0
         n = len(t)
         in_flags = np.zeros(n, dtype=np.uint32) if in_flags is None else np.asarray(in_flags, dtype=np.uint32)
-        acc_ok = (in_flags & ACC_SATURATED) == 0
-        gyro_ok = (in_flags & GYRO_SATURATED) == 0
         if self._t_last is None and n and in_flags[0] & GYRO_Z_ABSENT:
             self._without_z_gyro()
-        return self._run_batch(t, scale, gyro, acc, acc_ok, gyro_ok)
-
-    def _run_batch(self, t, scale, gyro, acc, acc_ok, gyro_ok) -> Result:
-        """The filter's run_batch (update() per sample, at compiled speed); it gets dt since the previous sample."""
-        n = len(t)
-        prev = np.empty_like(t)
-        prev[1:] = t[:-1]
+        dt, acc_ok, gyro_ok = np.empty(n), np.empty(n, dtype=np.bool_), np.empty(n, dtype=np.bool_)
         if n:
-            prev[0] = t[0] if self._t_last is None else self._t_last
-        out = self.filter.run_batch(np.asarray(gyro, dtype=float).reshape(n, 3), np.asarray(acc, dtype=float).reshape(n, 3),
-                                    (t - prev) * scale, acc_ok, gyro_ok)
+            t_last = t[0] if self._t_last is None else t.dtype.type(self._t_last)
+            _inputs(t, t_last, 1e-9 if t.dtype.kind in "iu" else 1.0, in_flags, dt, acc_ok, gyro_ok)
+        out = self.filter.run_batch(np.asarray(gyro, dtype=float).reshape(n, 3),
+                                    np.asarray(acc, dtype=float).reshape(n, 3), dt, acc_ok, gyro_ok)
         flags = np.asarray(out.flags, dtype=np.uint32)
-        accepted = np.flatnonzero((flags & INPUT_REJECTED) == 0)
-        if len(accepted):
-            self._t_last = t[accepted[-1]].item()
         bias = np.zeros((n, 3))
-        if out.bias is not None:
-            has = (flags & HAS_BIAS) != 0
-            bias[has] = out.bias[has]
+        last = _outputs(flags, bias if out.bias is None else np.asarray(out.bias, dtype=np.float64), bias)
+        if last >= 0:
+            self._t_last = t[last].item()
         return Result(up=np.ascontiguousarray(out.up), q=np.ascontiguousarray(out.q), bias=bias, flags=flags)
+
+
+@kernel
+def _flagged(flags, flag):
+    """Indices of the samples with the flag set."""
+    return np.nonzero(flags & flag)[0]
+
+
+@kernel
+def _changes(values, before):
+    """Indices where a value differs from the one before it (before: the value before the first)."""
+    out = np.empty(len(values), dtype=np.int64)
+    k = 0
+    for i in range(len(values)):
+        if values[i] != before:
+            out[k] = i
+            k += 1
+        before = values[i]
+    return out[:k]
+
+
+@kernel
+def _inputs(t, t_last, scale, flags, dt, acc_ok, gyro_ok):
+    """dt[i] = (t[i] - the time before it) * scale, s (t_last before the first), and which readings
+    the filter may trust: not a saturated accelerometer, not a saturated gyro."""
+    before = t_last
+    for i in range(len(t)):
+        dt[i] = (t[i] - before) * scale
+        before = t[i]
+        acc_ok[i] = (flags[i] & ACC_SATURATED) == 0
+        gyro_ok[i] = (flags[i] & GYRO_SATURATED) == 0
+
+
+@kernel
+def _outputs(flags, filter_bias, bias):
+    """bias[i] = filter_bias[i] where HAS_BIAS is set (else 0); the index of the last accepted sample, or -1."""
+    last = -1
+    for i in range(len(flags)):
+        if not flags[i] & INPUT_REJECTED:
+            last = i
+        has = (flags[i] & HAS_BIAS) != 0
+        for k in range(3):
+            bias[i, k] = filter_bias[i, k] if has else 0.0
+    return last
 
 
 def run(filter: Filter, t, gyro, acc, in_flags=None) -> Result:
@@ -117,23 +151,31 @@ def run(filter: Filter, t, gyro, acc, in_flags=None) -> Result:
 def records(result: Result, source: np.ndarray | None = None) -> np.ndarray:
     """ATTITUDE records from a Result; seq, times and the flags in PASSED_ON are copied from source."""
     n = len(result.flags)
-    out = messages.empty(messages.Kind.ATTITUDE, n)
-    up = result.up
-    rx, ry, rz = up[:, 0], up[:, 1], up[:, 2]
-    out["q"] = result.q
-    out["rest"] = up
-    out["axz"] = np.arctan2(rx, rz)
-    out["ayz"] = np.arctan2(ry, rz)
-    out["axr"] = np.arccos(np.clip(rx, -1.0, 1.0))
-    out["ayr"] = np.arccos(np.clip(ry, -1.0, 1.0))
-    out["azr"] = np.arccos(np.clip(rz, -1.0, 1.0))
-    out["roll"], out["pitch"] = frames.roll_pitch_from_up(up)
-    out["bias"] = result.bias
-    flags = result.flags.astype(np.uint32)
-    if source is not None:
-        out["seq"] = source["seq"]
-        out["t_sensor_ns"] = source["t_sensor_ns"]
-        out["t_host_ns"] = source["t_host_ns"]
-        flags |= source["flags"] & np.uint32(PASSED_ON)
-    out["flags"] = flags
+    out = np.empty(n, dtype=messages.ATTITUDE)
+    if source is None:
+        source = messages.empty(messages.Kind.CALIBRATED, n)
+    _fill(np.ascontiguousarray(result.up, dtype=np.float64), np.ascontiguousarray(result.q, dtype=np.float64),
+          np.ascontiguousarray(result.bias, dtype=np.float64), np.asarray(result.flags, dtype=np.uint32), source,
+          out)
     return out
+
+
+@kernel
+def _fill(up, q, bias, flags, source, out):
+    """out[i] from the filter's outputs and source[i], in one compiled loop (a numpy call per field costs
+    more than the arithmetic of a small batch); roll and pitch as frames.roll_pitch_from_up."""
+    for i in range(len(out)):
+        o, s = out[i], source[i]
+        rx, ry, rz = up[i, 0], up[i, 1], up[i, 2]
+        o.seq, o.t_sensor_ns, o.t_host_ns = s.seq, s.t_sensor_ns, s.t_host_ns
+        o.flags = flags[i] | (s.flags & PASSED_ON)
+        for k in range(4):
+            o.q[k] = q[i, k]
+        for k in range(3):
+            o.rest[k] = up[i, k]
+            o.bias[k] = bias[i, k]
+        o.axz, o.ayz = math.atan2(rx, rz), math.atan2(ry, rz)
+        o.axr = math.acos(min(max(rx, -1.0), 1.0))
+        o.ayr = math.acos(min(max(ry, -1.0), 1.0))
+        o.azr = math.acos(min(max(rz, -1.0), 1.0))
+        o.roll, o.pitch = math.atan2(ry, rz), math.atan2(-rx, math.hypot(ry, rz))
