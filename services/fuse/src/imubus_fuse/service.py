@@ -2,8 +2,10 @@
 
 Several algorithms share one subscription. Each runs in its own worker thread fed by its own
 bounded queue, so a slow algorithm loses batches (the oldest, counted) instead of holding up the
-subscriber, and an algorithm that raises is counted, logged and restarted from reset (disabled
-after --max-failures failures) while the others keep publishing.
+others, and an algorithm that raises is counted, logged and restarted from reset (disabled after
+--max-failures failures) while the others keep publishing. A single algorithm has no other to hold
+up: it runs in the subscriber's own thread, without the hand-off (a thread wake-up per batch, which
+costs more than fusing a small batch).
 """
 
 import dataclasses
@@ -57,12 +59,11 @@ class BatchQueue:
 class Handoff:
     """Counts a batch into the service's counters once every pipeline has finished with it."""
 
-    def __init__(self, svc: Service, batch, pipelines: int, on_done):
+    def __init__(self, svc: Service, batch, pipelines: int):
         self.batch = batch
         self._svc = svc
         self._left = pipelines
         self._lock = threading.Lock()
-        self._on_done = on_done
 
     def done(self) -> None:
         """One pipeline has fused, dropped or failed this batch."""
@@ -70,17 +71,17 @@ class Handoff:
             self._left -= 1
             last = self._left == 0
         if last:
-            # After the pipelines' own figures are in the status detail, so a report that shows
-            # these samples counted also shows what became of them.
-            self._on_done()
+            # After the pipelines' own figures: the status reads the counters before it builds the
+            # detail, so a report that shows these samples counted also shows what became of them.
             self._svc.count("samples", len(self.batch))
             self._svc.count("batches")
 
 
 class Pipeline:
-    """One algorithm on the bus: its filter, runner, publisher, queue and worker thread."""
+    """One algorithm on the bus: its filter, runner and publisher, and its queue and worker thread unless it
+    runs in the subscriber's thread (queue_batches None)."""
 
-    def __init__(self, svc: Service, filt: Filter, queue_batches: int, max_failures: int, on_change):
+    def __init__(self, svc: Service, filt: Filter, queue_batches: int | None, max_failures: int):
         self.svc = svc
         self.filter = filt
         self.name = filt.name
@@ -90,9 +91,8 @@ class Pipeline:
         self._params = (None, {})  # (params, their dict): asdict per batch would cost more than fusing it
         self.key = keys.attitude(svc.device, filt.name)
         self.publisher = svc.session.declare_publisher(self.key, congestion_control=zenoh.CongestionControl.BLOCK)
-        self.queue = BatchQueue(queue_batches)
+        self.queue = BatchQueue(queue_batches) if queue_batches is not None else None
         self.max_failures = max_failures
-        self.on_change = on_change
         self.state = "running"
         self.samples = 0
         self.batches = 0
@@ -103,16 +103,18 @@ class Pipeline:
         self.last_error = ""
         self._gap = False  # a batch was dropped: flag the next published sample GAP
         self._stopping = threading.Event()
-        self.thread = threading.Thread(target=self._work, name=f"fuse-{self.name}", daemon=True)
+        self.thread = (threading.Thread(target=self._work, name=f"fuse-{self.name}", daemon=True)
+                       if self.queue is not None else None)
 
     def start(self) -> None:
-        self.thread.start()
+        if self.thread is not None:
+            self.thread.start()
 
     def offer(self, handoff: Handoff) -> None:
-        """Queue a batch for this algorithm (from the subscriber's thread; never blocks on the filter)."""
-        if self.state != "running":
-            self.svc.drop(f"{self.name}_disabled", f"{self.name} is disabled: {self.last_error}", len(handoff.batch))
-            handoff.done()
+        """Fuse a batch now (no queue), or queue it for the worker (from the subscriber's thread; never blocks
+        on the filter then)."""
+        if self.queue is None or self.state != "running":
+            self._run(handoff)
             return
         dropped = self.queue.put(handoff)
         if dropped is not None:
@@ -134,12 +136,18 @@ class Pipeline:
                 if self._stopping.is_set():
                     return
                 continue
-            try:
-                if self.state == "running":
-                    self._process(handoff.batch)
-            finally:
-                self.on_change()
-                handoff.done()
+            self._run(handoff)
+
+    def _run(self, handoff: Handoff) -> None:
+        """Fuse one batch, or count it dropped if the algorithm is disabled (also while it was queued)."""
+        try:
+            if self.state == "running":
+                self._process(handoff.batch)
+            else:
+                self.svc.drop(f"{self.name}_disabled", f"{self.name} is disabled: {self.last_error}",
+                              len(handoff.batch))
+        finally:
+            handoff.done()
 
     def _process(self, batch) -> None:
         try:
@@ -191,7 +199,8 @@ class Pipeline:
     def status(self) -> dict:
         """Parameters and counts for the status report."""
         return {"key": self.key, "state": self.state, "params": self._params_dict(),
-                "samples": self.samples, "batches": self.batches, "queued_batches": len(self.queue),
+                "samples": self.samples, "batches": self.batches,
+                "queued_batches": len(self.queue) if self.queue is not None else 0,
                 "dropped_batches": self.dropped_batches, "dropped_samples": self.dropped_samples,
                 "failures": self.failures, "failed_samples": self.failed_samples, "last_error": self.last_error,
                 "restarts_on_new_calibration": self.restarts + self.runner.restarts,
@@ -204,54 +213,52 @@ def serve(args, filters: list[Filter]) -> int:
     queue_batches = getattr(args, "queue_batches", 256)
     max_failures = getattr(args, "max_failures", 10)
     with Service("fuse", args) as svc:
-        report_lock = threading.Lock()
-        pipelines: list[Pipeline] = []
-
-        def report():
-            with report_lock:
-                svc.detail = {"algorithm": ",".join(p.name for p in pipelines),
+        # One algorithm runs in the subscriber's thread; several get a queue and a worker each.
+        queued = queue_batches if len(filters) > 1 else None
+        pipelines = [Pipeline(svc, f, queued, max_failures) for f in filters]
+        svc.detail = lambda: {"algorithm": ",".join(p.name for p in pipelines),
                               "algorithms": {p.name: p.status() for p in pipelines}}
-
-        pipelines.extend(Pipeline(svc, f, queue_batches, max_failures, report) for f in filters)
-        closed = threading.Event()
+        closed = False
+        busy = threading.Lock()  # held while a sample is handled: shutdown waits for it
         seqs = SeqWatch()
 
         def on_sample(sample: zenoh.Sample) -> None:
-            if closed.is_set():
-                return
-            try:
-                _, batch = codec.decode(codec.payload_of(sample), expected=Kind.CALIBRATED)
-            except CodecError as e:
-                svc.drop("decode", str(e))
-                return
-            if len(batch) == 0:
-                svc.count("empty_batches")
-                return
-            svc.count_seen(seqs.follow(batch))
-            handoff = Handoff(svc, batch, len(pipelines), report)
-            for p in pipelines:
-                p.offer(handoff)
+            with busy:
+                if closed:
+                    return
+                try:
+                    _, batch = codec.decode(codec.payload_of(sample), expected=Kind.CALIBRATED)
+                except CodecError as e:
+                    svc.drop("decode", str(e))
+                    return
+                if len(batch) == 0:
+                    svc.count("empty_batches")
+                    return
+                svc.count_seen(seqs.follow(batch))
+                handoff = Handoff(svc, batch, len(pipelines))
+                for p in pipelines:
+                    p.offer(handoff)
 
-        report()
         for p in pipelines:
             p.start()
         sub = svc.session.declare_subscriber(keys.calibrated(svc.device), on_sample)
-        svc.log.info("fusing %s -> %s (a queue of %d batches each)", keys.calibrated(svc.device),
-                     ", ".join(p.key for p in pipelines), queue_batches)
+        how = f"a queue of {queue_batches} batches each" if queued else "in the subscriber's thread"
+        svc.log.info("fusing %s -> %s (%s)", keys.calibrated(svc.device), ", ".join(p.key for p in pipelines), how)
         try:
             svc.wait()
         finally:
             sub.undeclare()
-            closed.set()
+            with busy:
+                closed = True
             for p in pipelines:
                 p.stop()
             deadline = time.monotonic() + STOP_DRAIN_S
             for p in pipelines:
-                p.thread.join(max(0.0, deadline - time.monotonic()))
-                if p.thread.is_alive():
+                if p.thread is not None:
+                    p.thread.join(max(0.0, deadline - time.monotonic()))
+                if p.thread is not None and p.thread.is_alive():
                     svc.log.warning("%s did not finish its %d queued batches within %.0f s; leaving them",
                                     p.name, len(p.queue), STOP_DRAIN_S)
                 else:
                     p.publisher.undeclare()
-            report()
     return 0
