@@ -12,6 +12,9 @@ from .base import Params, param, register, unit_quat_and_up
 from .library import LibraryFilter
 
 TINY_ACC = 1e-6  # m/s²; a smaller reading keeps its direction at this length (VQF squares components)
+# updateBatch and the checks around it cost about as much as this many samples stepped one by one: a
+# shorter run of trusted steps (a live batch of one, say) goes sample by sample, with the same outputs.
+BATCH_MIN = 16
 
 
 @dataclass(frozen=True)
@@ -92,20 +95,20 @@ class Vqf(LibraryFilter):
         return 0
 
     def _steps(self, inp, action, dt, flags, rows, lo, hi) -> None:
-        """updateBatch over every run of fully trusted steps, one sample at a time elsewhere."""
+        """updateBatch over every run of at least BATCH_MIN fully trusted steps, one sample at a time elsewhere."""
         fast = ((action[lo:hi] == driver.STEP) & (inp["acc_ok"][lo:hi] != 0) & (inp["gyro_ok"][lo:hi] != 0)).tolist()
         i = lo
         while i < hi:
             j = i
             while j < hi and fast[j - lo]:
                 j += 1
-            if j > i and self._vqf is not None:
+            if j - i >= BATCH_MIN and self._vqf is not None:
                 state = self._vqf.state
                 if self._batch(inp[i:j], dt[i:j], rows[i:j]):
                     i = j
                     continue
                 self._vqf.state = state  # the library went wrong in the run: sample by sample, as update() would
-            else:
+            elif j == i or self._vqf is None:
                 j = i + 1  # (the first step creates the library, which needs the first interval)
             super()._steps(inp, action, dt, flags, rows, i, j)
             i = j
