@@ -105,19 +105,17 @@ class BiasTracker:
         acc = np.asarray(acc, dtype=float).reshape(-1, 3)
         if not len(t) == len(gyro) == len(acc):
             raise ValueError(f"bias tracking: {len(t)} times, {len(gyro)} gyro and {len(acc)} acc samples")
-        used = np.zeros((len(t), 3))
-        finite = (np.isfinite(t) & np.isfinite(gyro).all(axis=1) & np.isfinite(acc).all(axis=1)).tolist()
-        acc_g = (acc / STANDARD_GRAVITY).tolist()
-        gyro_dps = (gyro[:, list(self.axes)] / DEG).tolist()  # the rest test sees the axes that exist
-        # Python scalars in the loop: the state machine is sequential, and per-sample numpy
-        # indexing would cost more than the arithmetic.
-        for i, (ti, g, a, d, ok) in enumerate(zip(t.tolist(), gyro.tolist(), acc_g, gyro_dps, finite)):
-            used[i] = self._bias
-            if ok:
-                self._step(ti, g, a, d)
+        # Python scalars throughout: the state machine is sequential, and for the usual small batch a
+        # numpy call per step would cost more than the arithmetic.
+        used = []
+        axes = [i for i, on in enumerate(self.axes) if on]  # the rest test sees the axes that exist
+        for ti, g, a in zip(t.tolist(), gyro.tolist(), acc.tolist()):
+            used.append(self._bias)  # replaced, never changed in place, by _step
+            if math.isfinite(ti) and all(map(math.isfinite, g)) and all(map(math.isfinite, a)):
+                self._step(ti, g, [x / STANDARD_GRAVITY for x in a], [g[i] / DEG for i in axes])
             else:
                 self._restart("a non-finite sample")
-        return gyro - used
+        return gyro - np.array(used).reshape(-1, 3)
 
     # -- one sample ---------------------------------------------------------------------------------
     def _step(self, t: float, gyro, acc_g, gyro_dps) -> None:
