@@ -44,6 +44,10 @@ def encode_split(kind: Kind, records: np.ndarray) -> list[bytes]:
     return [encode(kind, records[i:i + step]) for i in range(0, max(len(records), 1), step)]
 
 
+# Kind number -> (kind, dtype, most records per payload), looked up once per decoded payload.
+_LAYOUT = {int(k): (k, DTYPES[k], max_records(k)) for k in Kind}
+
+
 def decode(payload: bytes | bytearray | memoryview, expected: Kind | None = None) -> tuple[Kind, np.ndarray]:
     """Decode a payload into (kind, records); raise CodecError for anything malformed."""
     buf = memoryview(payload).cast("B")
@@ -56,17 +60,15 @@ def decode(payload: bytes | bytearray | memoryview, expected: Kind | None = None
         raise CodecError(f"bad magic {bytes(magic)!r}, expected {MAGIC!r}")
     if version != VERSION:
         raise CodecError(f"unsupported version {version}, this decoder reads version {VERSION}")
-    try:
-        kind = Kind(kind)
-    except ValueError:
-        raise CodecError(f"unknown message kind {kind}") from None
+    if kind not in _LAYOUT:
+        raise CodecError(f"unknown message kind {kind}")
+    kind, dtype, most = _LAYOUT[kind]
     if expected is not None and kind != expected:
         raise CodecError(f"got a {kind.name} message where {Kind(expected).name} was expected")
-    dtype = DTYPES[kind]
     if size != dtype.itemsize:
         raise CodecError(f"{kind.name} record size {size} bytes, expected {dtype.itemsize}")
-    if count > max_records(kind):
-        raise CodecError(f"{kind.name} payload of {count} records is over the {max_records(kind)}-record limit")
+    if count > most:
+        raise CodecError(f"{kind.name} payload of {count} records is over the {most}-record limit")
     if len(buf) != HEADER_SIZE + count * size:
         raise CodecError(f"{kind.name} payload of {len(buf)} bytes does not hold {count} records of {size} bytes")
     # A copy, so the records outlive the Zenoh buffer and are writable.
