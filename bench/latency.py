@@ -174,9 +174,9 @@ class Processes:
 
 def pipeline_commands(algorithm: str):
     """The builder of the imubus pipeline chain fusing with `algorithm` (a name, a list, or 'all')."""
-    from imubus_fuse import filters
+    from imubus_fuse.cli import algorithm_names
 
-    names = filters.names() if algorithm == "all" else algorithm.split(",")
+    names = algorithm_names(algorithm)  # 'all': every algorithm a live fuse runs
 
     def build(args, zenoh_flags: list[str]) -> tuple[str, list[tuple[str, list[str]]], object]:
         """(key to subscribe, [(name, argv)], payload decoder) of the imubus pipeline."""
@@ -310,10 +310,12 @@ def table(results: list[Result], args) -> str:
                          f"{'':>10}{x.cpu_us / y.cpu_us:>9.2f}x  ({what})")
     lines.append("cpu us: CPU of the chain's three processes per sample (user + system)")
     lines.append("")
-    lines.append(f"{'chain':<14}{'stage':<12}{'us/sample':>11}{'% of a core':>13}")
+    lines.append(f"{'chain':<14}{'stage':<12}{'us/sample':>11}{'% of a core':>13}{'core-bound Hz':>15}")
     for r in results:
         for stage, (us, share) in ([] if r.error else r.stages.items()):
-            lines.append(f"{r.name:<14}{stage:<12}{us:>11.1f}{100 * share:>12.1f}%")
+            lines.append(f"{r.name:<14}{stage:<12}{us:>11.1f}{100 * share:>12.1f}%{1e6 / us:>15.0f}")
+    lines.append(f"core-bound Hz: the highest rate a stage sustains without loss at batch {args.batch}, from its CPU "
+                 "per sample: the rate at which it would use a whole core")
     one, many = by_name.get("pipeline"), next((r for r in results if r.name.startswith("pipeline[") and not r.error),
                                                  None)
     if one and many and getattr(args, "side_by_side", 0) > 1:
@@ -343,7 +345,8 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="bench", help="device name of the pipeline run")
     p.add_argument("--only", choices=["pipeline", "bare"], help="run one chain only; both when not given")
     p.add_argument("--algorithm", default=_default_algorithm(), metavar="NAME[,NAME...]",
-                   help="the fusion algorithm of the pipeline chain; several names: one pipeline chain each")
+                   help="the fusion algorithm of the pipeline chain; several names: one pipeline chain each; "
+                        "'all': the default one, then every algorithm side by side (--side-by-side all)")
     p.add_argument("--side-by-side", metavar="NAMES",
                    help="also run a pipeline fusing these algorithms side by side ('all' or a comma list) and "
                         "print the cost per extra algorithm against the first --algorithm")
@@ -364,6 +367,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(e))
     # SIGTERM unwinds like Ctrl-C, so the children are stopped on the way out.
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
+    if args.algorithm == "all":  # every algorithm side by side, against the default one alone
+        args.algorithm, args.side_by_side = _default_algorithm(), "all"
     algorithms = args.algorithm.split(",")
     chains = [("pipeline" if i == 0 else f"pipeline-{a}", pipeline_commands(a)) for i, a in enumerate(algorithms)]
     if args.side_by_side:
