@@ -269,9 +269,15 @@ def run(args: argparse.Namespace, profile: Profile, still: StillLimits, calibrat
         cal_key, zero_key = keys.calibration(svc.device), keys.calibration_zero_rate(svc.device)
 
         seqs = SeqWatch()
-        started = False
+        started = closed = False
+        busy = threading.Lock()  # held while a sample is handled: shutdown waits for it
 
         def on_raw(sample: zenoh.Sample) -> None:
+            with busy:
+                if not closed:
+                    handle(sample)
+
+        def handle(sample: zenoh.Sample) -> None:
             nonlocal started
             try:
                 _, raw = codec.decode(codec.payload_of(sample), expected=messages.Kind.RAW)
@@ -311,5 +317,7 @@ def run(args: argparse.Namespace, profile: Profile, still: StillLimits, calibrat
         for q in queryables:
             q.undeclare()
         sub.undeclare()
+        with busy:  # samples still queued for the callback are not published on an undeclared publisher
+            closed = True
         pub.undeclare()
     return 0
