@@ -5,6 +5,8 @@ import json
 import threading
 
 import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from conftest import start_service, stop_service, wait_until
 from imubus_contract import codec, keys, messages
@@ -29,6 +31,39 @@ def test_seq_watch_tells_a_restart_from_a_hole():
     batch["seq"] = [5, 9, 0]
     w.follow(batch)
     assert batch["flags"].tolist() == [GAP, GAP, RESTART]  # 2 -> 5 and 5 -> 9 are holes, 0 a restart
+
+
+def _reference(last, seq, flags):
+    """What a batch shows, step by step in plain Python: (after_hole, restart, missing, restarts)."""
+    after_hole, restart, missing, restarts = [], [], 0, 0
+    for s, f in zip(seq, flags):
+        step = 1 if last is None else s - last
+        is_restart = bool(f & RESTART) or step <= 0
+        after_hole.append(not is_restart and step > 1)
+        restart.append(is_restart)
+        missing += step - 1 if after_hole[-1] else 0
+        restarts += is_restart and last is not None
+        last = s
+    return after_hole, restart, missing, restarts
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.lists(st.tuples(st.sampled_from([1, 1, 1, 2, 0, -3]), st.booleans()), max_size=6),
+                max_size=8))
+def test_seq_watch_agrees_with_a_sample_by_sample_reference(batches):
+    # Mostly batches that go on by one (the usual case), with holes, steps back and RESTART flags.
+    w, last, seq = SeqWatch(), None, 100
+    for batch in batches:
+        seqs, flags = [], []
+        for step, flagged in batch:
+            seq += step
+            seqs.append(seq)
+            flags.append(RESTART if flagged else 0)
+        seen = w.observe(np.array(seqs, dtype=np.uint64), np.array(flags, dtype=np.uint32))
+        after_hole, restart, missing, restarts = _reference(last, seqs, flags)
+        assert seen.after_hole.tolist() == after_hole and seen.restart.tolist() == restart
+        assert (seen.missing, seen.restarts) == (missing, restarts)
+        last = seqs[-1] if seqs else last
 
 
 def test_a_restarted_acquire_is_a_restart_downstream(rendezvous):
