@@ -34,9 +34,12 @@ one subscription of `imu/<device>/calibrated` into one key per algorithm,
 `imu/<device>/attitude/<algorithm>`. Each algorithm runs in its own worker thread with its own
 bounded queue (`--queue-batches`, default 256 batches): one that is slower than its input drops
 its oldest queued batch (counted as `dropped_<alg>_queue_full`, the next published sample flagged
-GAP) instead of holding up the others; one that raises is counted (`dropped_<alg>_failed`), logged,
-and restarted from reset with the next batch; after `--max-failures` failures (default 10) it is
-disabled for the rest of the run (state `disabled` in the status detail) and the others carry on.
+GAP) instead of holding up the others. A single algorithm has no other to hold up: it runs in the
+subscriber's thread, without the hand-off to a worker (which costs more than fusing a small batch),
+and a stream faster than it can take backs up as on a slow link. An algorithm that raises is
+counted (`dropped_<alg>_failed`), logged, and restarted from reset with the next batch; after
+`--max-failures` failures (default 10) it is disabled for the rest of the run (state `disabled` in
+the status detail) and the others carry on.
 Every filter restarts at the first sample of a new `calibration_id` (a new gyro zero, measured
 while the device is still), so the error of the zero it replaced does not linger.
 Parameters: `--param NAME=VALUE` with one algorithm, `--param ALG.NAME=VALUE` with several.

@@ -12,7 +12,8 @@ from . import filters, offline
 
 DESCRIPTION = ("Fuse calibrated IMU samples into attitude. Live (default): subscribe to "
                "imu/<device>/calibrated and publish imu/<device>/attitude/<algorithm> for each algorithm "
-               "of --algorithm, side by side, each in its own worker with its own queue. "
+               "of --algorithm, side by side, each in its own worker with its own queue (a single "
+               "algorithm runs in the subscriber's thread). "
                "Offline (--input): read a CSV of calibrated samples and write a CSV of attitude "
                "with one algorithm (run once per algorithm, or use `imubus eval` to compare several).")
 ALL = "all"
@@ -39,8 +40,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="set an algorithm parameter (repeatable); with several algorithms write "
                         "ALG.NAME=VALUE; see the list below")
     g.add_argument("--queue-batches", type=_positive_int, default=256, metavar="N",
-                   help="live: batches each algorithm may have waiting; when it falls further behind, "
-                        "its oldest queued batch is dropped (counted) so the others are not held up")
+                   help="live, with several algorithms: batches each may have waiting; when it falls further "
+                        "behind, its oldest queued batch is dropped (counted) so the others are not held up")
     g.add_argument("--max-failures", type=_non_negative_int, default=10, metavar="N",
                    help="live: an algorithm that raises is restarted from reset; after N failures it is "
                         "disabled for the rest of the run (0: never disabled)")
