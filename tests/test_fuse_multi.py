@@ -176,8 +176,9 @@ def test_a_failing_and_a_slow_algorithm_do_not_stall_the_others(rendezvous):
         fail, slow = algos["test_failing"], algos["test_sleeping"]
         assert fail["state"] == "disabled" and fail["failures"] == 4
         assert "deliberate failure" in fail["last_error"]
-        assert counters["dropped_test_failing_failed"] == 4 * size
-        assert counters["dropped_test_failing_disabled"] == (n_batches - 4) * size
+        # A worker behind takes its queued batches as one, so a failure may cover several batches.
+        assert counters["dropped_test_failing_failed"] == fail["failed_samples"] >= 4 * size
+        assert counters["dropped_test_failing_failed"] + counters["dropped_test_failing_disabled"] == total
         assert slow["state"] == "running" and slow["dropped_batches"] > 0
         assert counters["dropped_test_sleeping_queue_full"] == slow["dropped_samples"] == slow["dropped_batches"] * size
         assert slow["samples"] + slow["dropped_samples"] == total  # each sample fused or counted as dropped

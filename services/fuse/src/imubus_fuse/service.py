@@ -13,6 +13,7 @@ import threading
 import time
 from collections import deque
 
+import numpy as np
 import zenoh
 from imubus_contract import codec, keys
 from imubus_contract.codec import CodecError
@@ -50,6 +51,15 @@ class BatchQueue:
             if not self._items:
                 self._cond.wait(timeout)
             return self._items.popleft() if self._items else None
+
+    def get_all(self, timeout: float) -> list:
+        """Every queued item, oldest first, or [] after timeout seconds with nothing queued."""
+        with self._cond:
+            if not self._items:
+                self._cond.wait(timeout)
+            items = list(self._items)
+            self._items.clear()
+            return items
 
     def __len__(self) -> int:
         with self._cond:
@@ -114,7 +124,7 @@ class Pipeline:
         """Fuse a batch now (no queue), or queue it for the worker (from the subscriber's thread; never blocks
         on the filter then)."""
         if self.queue is None or self.state != "running":
-            self._run(handoff)
+            self._run([handoff])
             return
         dropped = self.queue.put(handoff)
         if dropped is not None:
@@ -131,25 +141,28 @@ class Pipeline:
 
     def _work(self) -> None:
         while True:
-            handoff = self.queue.get(0.1)
-            if handoff is None:
+            # A worker that fell behind takes all it has queued as one batch: the cost per batch (Python
+            # around the filter, a publication) is paid once, so it catches up instead of dropping.
+            handoffs = self.queue.get_all(0.1)
+            if not handoffs:
                 if self._stopping.is_set():
                     return
                 continue
-            self._run(handoff)
+            self._run(handoffs)
 
-    def _run(self, handoff: Handoff) -> None:
-        """Fuse one batch, or count it dropped if the algorithm is disabled (also while it was queued)."""
+    def _run(self, handoffs: list[Handoff]) -> None:
+        """Fuse these batches as one, or count them dropped if the algorithm is disabled (also while queued)."""
         try:
+            batch = handoffs[0].batch if len(handoffs) == 1 else np.concatenate([h.batch for h in handoffs])
             if self.state == "running":
-                self._process(handoff.batch)
+                self._process(batch, len(handoffs))
             else:
-                self.svc.drop(f"{self.name}_disabled", f"{self.name} is disabled: {self.last_error}",
-                              len(handoff.batch))
+                self.svc.drop(f"{self.name}_disabled", f"{self.name} is disabled: {self.last_error}", len(batch))
         finally:
-            handoff.done()
+            for h in handoffs:
+                h.done()
 
-    def _process(self, batch) -> None:
+    def _process(self, batch, batches: int = 1) -> None:
         try:
             result = self.runner.run(batch["t_sensor_ns"], batch["gyro"], batch["acc"], batch["flags"],
                                      batch["calibration_id"])
@@ -162,10 +175,11 @@ class Pipeline:
             self._gap = False
         if not self.batches:
             records["flags"][0] |= RESTART  # this stream begins here
-        self.publisher.put(codec.encode(Kind.ATTITUDE, records))
+        for payload in codec.encode_split(Kind.ATTITUDE, records):
+            self.publisher.put(payload)
         self.svc.observe_latency(batch["t_host_ns"])
         self.samples += len(batch)
-        self.batches += 1
+        self.batches += batches
 
     def _failed(self, batch, error: Exception) -> None:
         """Count and log the failure; restart the algorithm from reset, or disable it after max_failures."""
