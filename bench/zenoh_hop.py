@@ -58,7 +58,8 @@ def run_relay(zs, stop: threading.Event, sub_key: str, pub_key: str) -> None:
     pub = zs.declare_publisher(pub_key, congestion_control=zenoh.CongestionControl.BLOCK)
     sub = zs.declare_subscriber(sub_key, lambda sample: pub.put(sample.payload))
     try:
-        stop.wait()
+        while not stop.wait(0.5):  # a timed wait: a SIGINT during an untimed one was seen left unserved
+            pass
     finally:
         sub.undeclare()
         pub.undeclare()
