@@ -209,7 +209,7 @@ def unit_quat_and_up(q) -> tuple[tuple, tuple]:
     n = math.sqrt(w * w + x * x + y * y + z * z)
     w, x, y, z = w / n, x / n, y / n, z / n
     ux, uy, uz = 2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z
-    m = math.hypot(ux, uy, uz)
+    m = math.sqrt(ux * ux + uy * uy + uz * uz)  # as the batch paths compute it, to the last bit
     return (w, x, y, z), (ux / m, uy / m, uz / m)
 
 
