@@ -266,9 +266,9 @@ def test_consumers_that_vanish_or_appear_neither_stall_nor_lose_the_replay(rende
     restarts = np.flatnonzero(att["flags"] & RESTART)
     assert len(restarts) == 2  # each fuse's stream begins flagged
     joined = att[restarts[1]:]
-    # A new peer's first payloads may travel through the router until its direct link to calibrate is
-    # up, and one batch in flight at that switch was once lost (5 of 14,720 samples). Once settled,
-    # within its first 1000 samples (0.5 s of wall time at speed 4), the second fuse got every one.
+    # Right after the second fuse's first batch, while its links to the other peers were still being
+    # set up, one batch was once missing (5 of 14,720 samples; the cause is not yet found). From its
+    # first 1000 samples on (0.5 s of wall time at speed 4), the second fuse got every one.
     settled = joined[1000:]
     assert len(joined) >= 20_000 - int(joined["seq"][0]) - 10
     assert settled["seq"].tolist() == list(range(int(settled["seq"][0]), 20_000))
