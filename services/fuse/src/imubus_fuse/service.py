@@ -15,7 +15,7 @@ from collections import deque
 
 import numpy as np
 import zenoh
-from imubus_contract import codec, keys
+from imubus_contract import codec, keys, messages
 from imubus_contract.codec import CodecError
 from imubus_contract.messages import GAP, RESTART, Kind
 from imubus_contract.sequence import SeqWatch
@@ -222,6 +222,24 @@ class Pipeline:
                 "rejected": dict(self.filter.rejected)}
 
 
+def warm(filt: Filter) -> None:
+    """Load the compiled code a live batch takes, for a batch as decoded (read-only) and as merged by a
+    worker, on a throwaway filter of the same kind: compiling on the first live batch stalls the stream."""
+    batch = messages.empty(Kind.CALIBRATED, 4)
+    batch["t_sensor_ns"] = batch["t_host_ns"] = np.arange(1, 5) * 5_000_000
+    batch["acc"] = (0.0, 0.0, 9.80665)
+    _, decoded = codec.decode(codec.encode(Kind.CALIBRATED, batch))
+    merged = np.concatenate([decoded, decoded])
+    merged["t_sensor_ns"] = np.arange(1, 9) * 5_000_000
+    for sample in (decoded, merged):
+        try:
+            runner = attitude.Runner(type(filt)(filt.params))
+            attitude.records(runner.run(sample["t_sensor_ns"], sample["gyro"], sample["acc"], sample["flags"],
+                                        sample["calibration_id"]), sample)
+        except Exception:  # a filter that fails is counted and handled when it fails live, not here
+            return
+
+
 def serve(args, filters: list[Filter]) -> int:
     """Run until stopped; one pipeline per filter, all fed from the same subscription."""
     queue_batches = getattr(args, "queue_batches", 256)
@@ -254,6 +272,7 @@ def serve(args, filters: list[Filter]) -> int:
                     p.offer(handoff)
 
         for p in pipelines:
+            warm(p.filter)
             p.start()
         sub = svc.session.declare_subscriber(keys.calibrated(svc.device), on_sample)
         how = f"a queue of {queue_batches} batches each" if queued else "in the subscriber's thread"
