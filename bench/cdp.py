@@ -9,6 +9,7 @@ import itertools
 import json
 import os
 import shutil
+import struct
 import subprocess
 import tempfile
 import time
@@ -160,20 +161,21 @@ def _varint(b: bytes, i: int) -> tuple[int, int]:
             return value, i
 
 
-def _fields(b: bytes) -> list[tuple[int, object]]:
+def protobuf_fields(b: bytes) -> list[tuple[int, object]]:
+    """(field number, value) pairs of one protobuf message, in order: varints, doubles, floats, bytes."""
     out, i = [], 0
     while i < len(b):
         key, i = _varint(b, i)
         number, wire = key >> 3, key & 7
         if wire == 0:
             value, i = _varint(b, i)
+        elif wire == 1:
+            value, i = struct.unpack_from("<d", b, i)[0], i + 8
         elif wire == 2:
             n, i = _varint(b, i)
             value, i = b[i:i + n], i + n
-        elif wire == 1:
-            value, i = b[i:i + 8], i + 8
         elif wire == 5:
-            value, i = b[i:i + 4], i + 4
+            value, i = struct.unpack_from("<f", b, i)[0], i + 4
         else:
             raise ValueError(f"unknown protobuf wire type {wire}")
         out.append((number, value))
@@ -183,17 +185,17 @@ def _fields(b: bytes) -> list[tuple[int, object]]:
 def viewer_timelines(state: bytes) -> dict[str, dict]:
     """{timeline: {"first": ns, "last": ns, "cursor": ns or None}} of the recording the viewer shows."""
     out = {}
-    for number, recording in _fields(state):
+    for number, recording in protobuf_fields(state):
         if number != 3 or not isinstance(recording, bytes):
             continue
-        for n2, timeline in _fields(recording):
+        for n2, timeline in protobuf_fields(recording):
             if n2 != 2 or not isinstance(timeline, bytes):
                 continue
-            t = dict(_fields(timeline))
+            t = dict(protobuf_fields(timeline))
             if not isinstance(t.get(1), bytes) or not isinstance(t.get(3), bytes):
                 continue
-            name = dict(_fields(t[1])).get(1, b"").decode()
-            loaded = dict(_fields(t[3]))
-            cursor = dict(_fields(t[4])).get(1) if isinstance(t.get(4), bytes) else None
+            name = dict(protobuf_fields(t[1])).get(1, b"").decode()
+            loaded = dict(protobuf_fields(t[3]))
+            cursor = dict(protobuf_fields(t[4])).get(1) if isinstance(t.get(4), bytes) else None
             out[name] = {"first": loaded.get(1), "last": loaded.get(2), "cursor": cursor}
     return out

@@ -1,6 +1,7 @@
 """Shared test helpers: free ports, a Zenoh rendezvous on loopback, waiting on conditions."""
 
 import atexit
+import importlib.util
 import json
 import os
 import shutil
@@ -73,6 +74,15 @@ def rendezvous():
     r = Rendezvous()
     yield r
     r.close()
+
+
+def load_bench(name: str):
+    """A bench/ script as a module, loaded by its path: bench/ on sys.path would shadow packages with its
+    scripts' names (bench/serial.py)."""
+    spec = importlib.util.spec_from_file_location(f"imubus_bench_{name}", REPO / "bench" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def start_service(module: str, args: list[str]) -> subprocess.Popen:

@@ -11,29 +11,18 @@ renderer keeps it from reaching the live edge (docs/viewing.md), so the test is 
 machine can draw it, not in every suite.
 """
 
-import importlib.util
 import os
 import select
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
 
-from conftest import free_port, stop_service
+from conftest import free_port, load_bench, stop_service
 
 
-def _load_cdp():
-    # By path: bench/ on sys.path would shadow packages with its scripts' names (bench/serial.py).
-    path = Path(__file__).resolve().parents[1] / "bench" / "cdp.py"
-    spec = importlib.util.spec_from_file_location("imubus_bench_cdp", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-cdp = _load_cdp()
+cdp = load_bench("cdp")
 
 CHROMIUM = cdp.find_chromium()
 pytestmark = [

@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from conftest import free_port, stop_service
+from conftest import free_port, load_bench, stop_service
 
 websockets = pytest.importorskip("websockets.sync.client")
 
@@ -16,35 +16,10 @@ SUBPROTOCOL = "foxglove.sdk.v1"  # what foxglove-sdk 0.30 speaks (it refuses the
 MESSAGE_DATA = 0x01  # binary opcode: u8 op, u32 subscription id, u64 log time (ns), payload
 
 
-def _varint(b: bytes, i: int) -> tuple[int, int]:
-    value = shift = 0
-    while True:
-        byte = b[i]
-        i += 1
-        value |= (byte & 0x7F) << shift
-        shift += 7
-        if byte < 0x80:
-            return value, i
-
-
 def protobuf_fields(b: bytes) -> dict[int, list]:
-    """{field number: [values]} of one protobuf message (varints, doubles, nested bytes)."""
+    """{field number: [values]} of one protobuf message."""
     out: dict[int, list] = {}
-    i = 0
-    while i < len(b):
-        key, i = _varint(b, i)
-        number, wire = key >> 3, key & 7
-        if wire == 0:
-            value, i = _varint(b, i)
-        elif wire == 1:
-            value, i = struct.unpack_from("<d", b, i)[0], i + 8
-        elif wire == 2:
-            n, i = _varint(b, i)
-            value, i = b[i:i + n], i + n
-        elif wire == 5:
-            value, i = struct.unpack_from("<f", b, i)[0], i + 4
-        else:
-            raise ValueError(f"wire type {wire}")
+    for number, value in load_bench("cdp").protobuf_fields(b):
         out.setdefault(number, []).append(value)
     return out
 
