@@ -95,7 +95,8 @@ def test_attitude_quaternion_is_xyzw_and_angles_in_degrees(tmp_path):
 
     path = _record(tmp_path, fill)
     s = rrd.summary(path)
-    assert s["attitude/seed/pose"] == 5 and s["attitude/seed/pose/up"] == 5
+    assert s["attitude/seed/pose"] == 5 and "attitude/seed/pose/up" not in s  # the arrow rides in the pose's chunk
+    assert len(rrd.column(path, "attitude/seed/pose", "Arrows3D:vectors")) == 5
     assert s["attitude/seed/pose/box"] == 0  # static body
     assert s["attitude/mahony/pose"] == 3
     assert s["attitude/seed/angles"] == 5
@@ -115,7 +116,9 @@ def test_truth_pose_up_and_angles(tmp_path):
     tr["up"] = frames.up_from_quat(tr["q"])
     path = _record(tmp_path, lambda m: m.truth(tr))
     s = rrd.summary(path)
-    assert s["truth/pose"] == 4 and s["truth/pose/up"] == 4 and s["truth/pose/box"] == 0
+    assert s["truth/pose"] == 4 and s["truth/pose/box"] == 0
+    up = np.array(rrd.column(path, "truth/pose", "Arrows3D:vectors"))[:, 0, :]
+    assert np.allclose(up, tr["up"], atol=1e-6)
     angles = np.array(rrd.column(path, "truth/angles", "Scalars:scalars"))
     assert np.allclose(angles, np.degrees([0.3, 0.1]))
     q = np.array(rrd.column(path, "truth/pose", "Transform3D:quaternion"))[:, 0, :]

@@ -17,6 +17,11 @@ def scrolling(window_s: float) -> list[rrb.VisibleTimeRange]:
                                  end=rrb.TimeRangeBoundary.cursor_relative()) for t in TIMELINES]
 
 
+# Every 3D view looks at the boxes from the same place, far enough to hold a whole box at any attitude
+# (the viewer's own choice frames the scene's bounds, and a box then fills the view edge to edge).
+EYE = dict(position=(1.4, -1.8, 1.1), look_target=(0.0, 0.0, 0.0), eye_up=(0.0, 0.0, 1.0))
+
+
 def _pose_contents(streams: Iterable[str]) -> list[str]:
     return [f"/{p}/pose/**" for p in streams]
 
@@ -30,15 +35,18 @@ def blueprint(algorithms: Iterable[str] = (), has_truth: bool = False,
     def TimeSeriesView(**kw):  # noqa: N802 (stands for rerun's, with the scrolling window)
         return rrb.TimeSeriesView(time_ranges=scrolling(window_s), **kw)
 
+    def Spatial3DView(**kw):  # noqa: N802 (stands for rerun's, with the common eye)
+        return rrb.Spatial3DView(origin="/", eye_controls=rrb.EyeControls3D(**EYE), **kw)
+
     truth = [TRUTH] if has_truth else []
     # One 3D view with every box overlaid, then one per stream side by side (truth drawn in each).
-    scenes = [rrb.Spatial3DView(name="all attitudes", origin="/",
+    scenes = [Spatial3DView(name="all attitudes",
                                 contents=_pose_contents([f"{ATTITUDE}/{a}" for a in algorithms] + truth)
                                 or [f"/{ATTITUDE}/**", f"/{TRUTH}/**"])]
-    scenes += [rrb.Spatial3DView(name=a, origin="/", contents=_pose_contents([f"{ATTITUDE}/{a}"] + truth))
+    scenes += [Spatial3DView(name=a, contents=_pose_contents([f"{ATTITUDE}/{a}"] + truth))
                for a in algorithms]
     if has_truth:
-        scenes.append(rrb.Spatial3DView(name="truth", origin="/", contents=_pose_contents(truth)))
+        scenes.append(Spatial3DView(name="truth", contents=_pose_contents(truth)))
     angles = [TimeSeriesView(name=f"{a} angles (deg)", origin=f"/{ATTITUDE}/{a}/angles") for a in algorithms]
     if has_truth:
         angles.append(TimeSeriesView(name="truth angles (deg)", origin=f"/{TRUTH}/angles"))

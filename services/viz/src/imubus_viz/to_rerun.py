@@ -6,11 +6,12 @@ entity per sensor sends a third of the chunks one entity per axis would):
     raw                                   ADC counts, series AdcRx..AdcGyroZ (AdcGyroZ skipped when GYRO_Z_ABSENT)
     calibrated/acc                        m/s², series x, y, z
     calibrated/gyro                       rad/s, series x, y, z (z skipped when GYRO_Z_ABSENT)
-    attitude/<algorithm>/pose             Transform3D, quaternion x,y,z,w (w,x,y,z on the bus)
+    attitude/<algorithm>/pose             Transform3D, quaternion x,y,z,w (w,x,y,z on the bus), and Arrows3D,
+                                          the estimated up direction in the sensor frame (one chunk for both:
+                                          data at the entity of a transform is drawn in its frame)
     attitude/<algorithm>/pose/box         Boxes3D (static), the sensor body
-    attitude/<algorithm>/pose/up          Arrows3D, the estimated up direction in the sensor frame
     attitude/<algorithm>/angles           degrees, series roll, pitch, axz, ayz
-    truth/pose, truth/pose/box, truth/pose/up, truth/angles (roll, pitch)   likewise
+    truth/pose, truth/pose/box, truth/angles (roll, pitch)   likewise
     status/<service>                      TextLog, one line per report, and one when its liveliness token
                                           comes or goes (gone: it is no longer there, whatever it last reported)
     status/<service>/latency_ms           end-to-end latency, ms, series p50, p99
@@ -74,14 +75,14 @@ class RerunMapper:
                               columns=rr.Scalars.columns(scalars=values.ravel()).partition([len(names)] * len(values)))
 
     def _pose(self, root: str, index: list, q_wxyz: np.ndarray, up: np.ndarray) -> None:
-        self.rec.send_columns(f"{root}/pose", indexes=index, columns=rr.Transform3D.columns(quaternion=quat_xyzw(q_wxyz)))
-        self.rec.send_columns(f"{root}/pose/up", indexes=index,
-                              columns=rr.Arrows3D.columns(vectors=np.asarray(up, float)))
+        self.rec.send_columns(f"{root}/pose", indexes=index,
+                              columns=[*rr.Transform3D.columns(quaternion=quat_xyzw(q_wxyz)),
+                                       *rr.Arrows3D.columns(vectors=np.asarray(up, float))])
 
     def _body(self, root: str, name: str, color, fill: rr.components.FillMode) -> None:
         self.rec.log(f"{root}/pose/box", rr.Boxes3D(half_sizes=[BOX_HALF_SIZES], colors=[color], labels=[name],
                                                      fill_mode=fill), static=True)
-        self.rec.log(f"{root}/pose/up", rr.Arrows3D.from_fields(colors=[color]), static=True)
+        self.rec.log(f"{root}/pose", rr.Arrows3D.from_fields(colors=[color]), static=True)
 
     # -- one method per message kind ------------------------------------------------------------
     def raw(self, batch: np.ndarray) -> int:
