@@ -50,6 +50,19 @@ def test_round_trip(kind, n):
     assert got.flags.writeable
 
 
+def test_many_payloads_decode_as_one_array_skipping_the_malformed():
+    rng = np.random.default_rng(3)
+    batches = [_filled(Kind.ATTITUDE, n, rng) for n in (1, 0, 3, 1)]
+    payloads = [codec.encode(Kind.ATTITUDE, b) for b in batches]
+    payloads.insert(2, payloads[0][:-1])  # truncated
+    payloads.insert(4, codec.encode(Kind.RAW, empty(Kind.RAW, 1)))  # another kind
+    got, errors = codec.decode_many(payloads, Kind.ATTITUDE)
+    assert got.tobytes() == b"".join(b.tobytes() for b in batches) and len(got) == 5
+    assert len(errors) == 2 and "does not hold" in errors[0] and "RAW message where ATTITUDE" in errors[1]
+    got["flags"] = 1
+    assert codec.decode_many([], Kind.RAW)[0].dtype == DTYPES[Kind.RAW]
+
+
 def test_header_is_little_endian_and_documented():
     batch = empty(Kind.RAW, 2)
     batch["seq"] = [1, 2]

@@ -48,9 +48,8 @@ def encode_split(kind: Kind, records: np.ndarray) -> list[bytes]:
 _LAYOUT = {int(k): (k, DTYPES[k], max_records(k)) for k in Kind}
 
 
-def decode(payload: bytes | bytearray | memoryview, expected: Kind | None = None) -> tuple[Kind, np.ndarray]:
-    """Decode a payload into (kind, records); raise CodecError for anything malformed."""
-    buf = memoryview(payload).cast("B")
+def _check(buf: memoryview, expected: Kind | None) -> tuple[Kind, np.dtype, int]:
+    """(kind, dtype, record count) of a payload's header; CodecError for anything malformed."""
     if len(buf) < HEADER_SIZE:
         raise CodecError(f"payload of {len(buf)} bytes is shorter than the {HEADER_SIZE}-byte header")
     if len(buf) > MAX_PAYLOAD_BYTES:
@@ -71,8 +70,33 @@ def decode(payload: bytes | bytearray | memoryview, expected: Kind | None = None
         raise CodecError(f"{kind.name} payload of {count} records is over the {most}-record limit")
     if len(buf) != HEADER_SIZE + count * size:
         raise CodecError(f"{kind.name} payload of {len(buf)} bytes does not hold {count} records of {size} bytes")
+    return kind, dtype, count
+
+
+def decode(payload: bytes | bytearray | memoryview, expected: Kind | None = None) -> tuple[Kind, np.ndarray]:
+    """Decode a payload into (kind, records); raise CodecError for anything malformed."""
+    buf = memoryview(payload).cast("B")
+    kind, dtype, count = _check(buf, expected)
     # A copy, so the records outlive the Zenoh buffer and are writable.
     return kind, np.frombuffer(buf, dtype=dtype, count=count, offset=HEADER_SIZE).copy()
+
+
+def decode_many(payloads: list, expected: Kind) -> tuple[np.ndarray, list[str]]:
+    """The records of many payloads of one kind as one array, in order, and why each malformed one was skipped.
+
+    One array for all: at kHz rates with a record per payload, an array per payload costs more than the
+    header checks.
+    """
+    bodies, errors = [], []
+    for payload in payloads:
+        buf = memoryview(payload).cast("B")
+        try:
+            _check(buf, expected)
+        except CodecError as e:
+            errors.append(str(e))
+            continue
+        bodies.append(buf[HEADER_SIZE:])
+    return np.frombuffer(bytearray().join(bodies), dtype=DTYPES[Kind(expected)]), errors  # writable, one copy
 
 
 def payload_of(sample) -> bytes:

@@ -1,7 +1,7 @@
 """The viz service: subscribes to imu/** and draws every stream of its device in rerun or Foxglove.
 
-Zenoh callbacks only enqueue (key, payload) on a bounded queue; one worker thread decodes and
-does every rerun and Foxglove call, so a recording is only ever touched from one thread. The worker
+Zenoh callbacks only append (key, payload) to a bounded inbox; one worker thread, waking every
+WAKE_S rather than for each sample, takes it whole, decodes and does every rerun and Foxglove call, so a recording is only ever touched from one thread. The worker
 hands each batch to every outlet (outlets.py): the live view at the display rate, the .rrd file at
 its own rate, each gathering its streams and sending one call per stream per flush.
 """
@@ -11,7 +11,6 @@ import importlib.util
 import json
 import math
 import os
-import queue
 import re
 import shutil
 import socket
@@ -37,6 +36,7 @@ DEFAULT_CONNECT = f"rerun+http://127.0.0.1:{DEFAULT_GRPC_PORT}/proxy"
 DEFAULT_DISPLAY_RATE_HZ = 30.0
 DEFAULT_VIEWER_HISTORY = "60s"
 FLUSH_TIMEOUT_S = 2.0
+WAKE_S = 0.05  # the worker takes the inbox this often: far below a flush period, far above a sample period
 _KINDS = {"raw": messages.Kind.RAW, "calibrated": messages.Kind.CALIBRATED,
           "attitude": messages.Kind.ATTITUDE, "truth": messages.Kind.TRUTH}
 
@@ -277,7 +277,7 @@ class Dispatcher:
 
     def __init__(self, svc: Service, outlets: list[Outlet]):
         self.svc, self.outlets = svc, outlets
-        self._pending: dict[tuple[str, str | None], list[np.ndarray]] = {}  # decoded, not yet gathered
+        self._pending: dict[tuple[str, str | None], list[bytes]] = {}  # payloads, decoded when gathered
         # Liveliness changes from Zenoh's threads, drawn by flush(): kept apart from the bounded queue so
         # that a service's coming or going is never dropped with the samples of a full queue.
         self._presence: list[tuple[str, bool, int]] = []
@@ -328,16 +328,10 @@ class Dispatcher:
         self.svc.count("status_reports")
 
     def _batch(self, kind: str, name: str | None, payload: bytes) -> None:
-        try:
-            _, batch = codec.decode(payload, expected=_KINDS[kind])
-        except codec.CodecError as e:
-            self.svc.drop("decode", f"{kind}{'/' + name if name else ''}: {e}")
-            return
         if kind == "attitude" and name is None:
             self.svc.drop("bad_key", "attitude key without an algorithm name")
             return
-        if len(batch):
-            self._pending.setdefault((kind, name), []).append(batch)
+        self._pending.setdefault((kind, name), []).append(payload)
 
     def gather(self) -> None:
         """Hand what arrived since the last call to every outlet, one batch per stream, counting it once.
@@ -346,8 +340,10 @@ class Dispatcher:
         numpy calls would cost more than the drawing.
         """
         pending, self._pending = self._pending, {}
-        for (kind, name), batches in pending.items():
-            batch = join(batches)
+        for (kind, name), payloads in pending.items():
+            batch, errors = codec.decode_many(payloads, _KINDS[kind])
+            for e in errors:
+                self.svc.drop("decode", f"{kind}{'/' + name if name else ''}: {e}")
             good = _finite(kind, batch)
             skipped = len(batch) - int(np.count_nonzero(good))
             if skipped:
@@ -387,32 +383,48 @@ def _finite(kind: str, batch: np.ndarray) -> np.ndarray:
     return good
 
 
-def join(batches: list[np.ndarray]) -> np.ndarray:
-    """One batch from many of one dtype (np.concatenate is slow on many small structured arrays)."""
-    if len(batches) == 1:
-        return batches[0]
-    return np.frombuffer(b"".join(b.tobytes() for b in batches), dtype=batches[0].dtype)
+class Inbox:
+    """A bounded list of (key, payload) filled from Zenoh's threads and taken whole by the worker."""
+
+    def __init__(self, capacity: int):
+        self.capacity = capacity
+        self.closed = threading.Event()
+        self._items: list = []
+        self._lock = threading.Lock()
+
+    def put(self, item) -> bool:
+        """Append item; False (and nothing kept) when the inbox is full."""
+        with self._lock:
+            if len(self._items) >= self.capacity:
+                return False
+            self._items.append(item)
+            return True
+
+    def take(self) -> list:
+        """Everything put since the last take, oldest first."""
+        with self._lock:
+            items, self._items = self._items, []
+        return items
 
 
-def _work(q: queue.Queue, dispatcher: Dispatcher, svc: Service) -> None:
+def _work(inbox: Inbox, dispatcher: Dispatcher, svc: Service) -> None:
     gather_s = min([LIVE_GATHER_S] + [o.gather_s for o in dispatcher.outlets])
     deadlines = [time.monotonic() + o.gather_s for o in dispatcher.outlets]
     next_gather = time.monotonic() + gather_s
     while True:
-        try:
-            item = q.get(timeout=max(0.0, min(deadlines + [next_gather]) - time.monotonic()))
-        except queue.Empty:
-            item = ()
-        if item is None:
-            dispatcher.gather()
-            for o in dispatcher.outlets:
-                dispatcher.flush(o, final=True)
-            return
-        if item:
+        # Waking on a period, not per sample: at 1 kHz a wake-up per sample cost more than its decoding.
+        closing = inbox.closed.wait(max(0.0, min(deadlines + [next_gather, time.monotonic() + WAKE_S])
+                                         - time.monotonic()))
+        for item in inbox.take():
             try:
                 dispatcher.handle(*item)
             except Exception as e:  # one bad sample must not end the drawing
                 svc.drop("render", f"{type(e).__name__}: {e}")
+        if closing:
+            dispatcher.gather()
+            for o in dispatcher.outlets:
+                dispatcher.flush(o, final=True)
+            return
         now = time.monotonic()
         if now >= next_gather:
             dispatcher.gather()
@@ -451,18 +463,17 @@ def main(argv=None) -> int:
             svc.log.error("cannot start the viewer: %s", e)
             return 1
         svc.detail = {"mode": args.mode, "rrd": args.rrd, "url": out.url, "display_rate_hz": args.display_rate}
-        q: queue.Queue = queue.Queue(maxsize=args.queue_size)
+        inbox = Inbox(args.queue_size)
 
         def on_sample(sample) -> None:
             try:
-                q.put_nowait((str(sample.key_expr), codec.payload_of(sample)))
+                if not inbox.put((str(sample.key_expr), codec.payload_of(sample))):
+                    svc.drop("queue_full", f"drawing falls behind; queue of {args.queue_size} batches is full")
             except codec.CodecError as e:
                 svc.drop("oversized", str(e))
-            except queue.Full:
-                svc.drop("queue_full", f"drawing falls behind; queue of {args.queue_size} batches is full")
 
         dispatcher = Dispatcher(svc, out.outlets)
-        worker = threading.Thread(target=_work, args=(q, dispatcher, svc), name="viz-worker")
+        worker = threading.Thread(target=_work, args=(inbox, dispatcher, svc), name="viz-worker")
         worker.start()
         subs = [svc.session.declare_subscriber(keys.ALL, on_sample),
                 svc.session.liveliness().declare_subscriber(
@@ -473,7 +484,7 @@ def main(argv=None) -> int:
         finally:
             for sub in subs:
                 sub.undeclare()
-            q.put(None)
+            inbox.closed.set()
             worker.join(timeout=10)
             out.close(svc.log)
     return 0
