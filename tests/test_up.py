@@ -92,10 +92,35 @@ def test_sigterm_at_any_moment_of_the_start_up_is_a_clean_stop(delay_s):
     assert "stopped cleanly" in out, out
 
 
+def _catches(pid: int, sig: int) -> bool:
+    """Whether a process has a handler for sig (its SigCgt mask in /proc)."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            mask = next(int(line.split()[1], 16) for line in f if line.startswith("SigCgt:"))
+    except (OSError, StopIteration):
+        return False
+    return bool(mask >> (sig - 1) & 1)
+
+
+def _maps(pid: int, name: str) -> bool:
+    """Whether a process has a file of that name mapped (a loaded native library)."""
+    try:
+        with open(f"/proc/{pid}/maps") as f:
+            return any(line.rstrip().endswith(name) for line in f)
+    except OSError:
+        return False
+
+
 @pytest.mark.parametrize("module", ["imubus_fuse", "imubus_calibrate", "imubus_acquire", "imubus_viz"])
 def test_a_service_stopped_while_it_imports_exits_cleanly(module, rendezvous):
     proc = subprocess.Popen([sys.executable, "-m", module, *rendezvous.service_args(), "--zenoh-listen", "none"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(0.05)  # well inside the imports (they take a few hundred ms)
+    # Signalled once its entry module holds stops (it then catches SIGTERM), while the imports that
+    # follow still run (a few hundred ms): not after a fixed sleep, which a slow start outlasts.
+    deadline = time.monotonic() + 10
+    while not _catches(proc.pid, signal.SIGTERM) and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.002)
+    imported = _maps(proc.pid, "zenoh.abi3.so")  # Zenoh's native library, loaded by the imports after hold()
     code, _, err = stop_service(proc)
+    assert not imported, "stops were held only once the imports were done"
     assert code == 0 and "Traceback" not in err, err[-3000:]
