@@ -67,6 +67,11 @@ def stop_service(proc) -> tuple[int, str]:
     return proc.returncode, err
 
 
+def running(statuses) -> bool:
+    """Whether a status report says the service is running: its subscriptions are in place."""
+    return any(s.get("state") == "running" for s in statuses.snapshot())
+
+
 class Harness:
     """One calibrate service on the test's rendezvous: raw in, calibrated and status out, queries."""
 
@@ -88,7 +93,8 @@ class Harness:
         self.seq = 0
         self.proc = start_service(rendezvous.endpoint, self.device, "--save-dir", str(save_dir), *extra)
         self.err = ""
-        wait_until(lambda: self.statuses.snapshot() or self.proc.poll() is not None, what="the first status report")
+        wait_until(lambda: running(self.statuses) or self.proc.poll() is not None,
+                   what="a report of the service running")
         assert self.proc.poll() is None, self.proc.communicate()[1]
 
     def publish(self, n=10, **kw):
@@ -145,7 +151,7 @@ def test_live_zero_rate_then_calibrated(rendezvous, tmp_path):
     rng = np.random.default_rng(0)
     seq = 0
     try:
-        wait_until(lambda: statuses.snapshot(), what="the first status report")
+        wait_until(lambda: running(statuses), what="a report of the service running")
 
         def publish(n=10, **kw):
             nonlocal seq
@@ -225,7 +231,7 @@ def test_live_moving_device_times_out(rendezvous, tmp_path):
     rng = np.random.default_rng(1)
     seq = 0
     try:
-        wait_until(lambda: statuses.snapshot(), what="the first status report")
+        wait_until(lambda: running(statuses), what="a report of the service running")
 
         def progress():
             nonlocal seq

@@ -9,6 +9,7 @@ from imubus_contract import messages
 from imubus_contract.units import DEG, STANDARD_GRAVITY
 
 from .calibration import Calibration
+from .kernel import convert_rows
 from .profiles import AXES, Profile
 
 
@@ -48,6 +49,8 @@ class Conversion:
         self._limit = np.array([p.range_g or inf] * 3 + [p.range_dps or inf] * n_gyro)
         self._sensor_flag = np.array([messages.ACC_SATURATED] * 3 + [messages.GYRO_SATURATED] * n_gyro,
                                      dtype=np.uint32)
+        self._stops = np.array(p.end_stops if p.end_stops is not None else (-np.inf, np.inf), dtype=float)
+        self._channel_index = np.array(self._channels, dtype=np.int64)
         # Readings -> sensor-frame SI (acc m/s², gyro rad/s): si = reading @ to_si + si_offset, with
         # the calibration's accel correction matrix @ (r - offset) folded in.
         accel = calibration.accel if calibration is not None else None
@@ -138,15 +141,16 @@ class Conversion:
         out = np.empty(len(raw), dtype=messages.CALIBRATED)
         for name in ("seq", "t_sensor_ns", "t_host_ns"):
             out[name] = raw[name]
-        counts = raw["counts"][:, self._channels]
-        readings = self._readings(counts)
-        si = self._si(readings)
+        z_absent = 0 if self.has_z else messages.GYRO_Z_ABSENT
+        flags = raw["flags"] | np.uint32(z_absent | extra_flags)
+        si = np.empty((len(raw), 6))
+        convert_rows(raw["counts"], self._channel_index, self._vref, self._full_scale, self._zero, self._per_unit,
+                     self._invert, self._limit, self._stops, self._sensor_flag, self._to_si, self._si_offset,
+                     flags, si)
         if bias_rad_s is not None:
             bias = np.asarray(bias_rad_s, dtype=float)
             si[:, 3:] -= bias if self.has_z else bias * (1.0, 1.0, 0.0)  # an absent axis stays 0
-        out["acc"], out["gyro"] = si[:, :3], si[:, 3:]
-        z_absent = 0 if self.has_z else messages.GYRO_Z_ABSENT
-        out["flags"] = raw["flags"] | self._saturation(counts, readings) | np.uint32(z_absent | extra_flags)
+        out["acc"], out["gyro"], out["flags"] = si[:, :3], si[:, 3:], flags
         out["calibration_id"] = self.calibration_id if calibration_id is None else calibration_id
         return out
 

@@ -79,6 +79,8 @@ class LiveCalibration:
         if self.tracker is None:
             log.info("bias tracking off")
         svc.detail = self.detail  # built when a status is published
+        # The compiled conversion is loaded (or, without numba's cache, compiled) now, not on the first sample.
+        self.conversion.calibrate_batch(messages.empty(messages.Kind.RAW, 1))
 
     # -- the stream ---------------------------------------------------------------------------------
     def process(self, raw: np.ndarray) -> np.ndarray:
