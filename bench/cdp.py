@@ -17,6 +17,7 @@ import urllib.request
 from pathlib import Path
 
 CHROMIUM_NAMES = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
+MESA_EGL = "/usr/share/glvnd/egl_vendor.d/50_mesa.json"  # Debian: libegl-mesa0 with libgl1-mesa-dri
 
 
 def find_chromium() -> str | None:
@@ -28,16 +29,23 @@ def find_chromium() -> str | None:
     return None
 
 
+def software_gl() -> str:
+    """Chromium's --use-angle backend for drawing without a GPU: Mesa's llvmpipe where installed."""
+    return "gl-egl" if os.path.exists(MESA_EGL) else "swiftshader"
+
+
 class Browser:
     """One headless Chromium process with a DevTools port, and one page driven through its websocket."""
 
     def __init__(self, exe: str, port: int, width: int = 1600, height: int = 900):
         self.profile = tempfile.mkdtemp(prefix="imubus-chromium-")
-        # Software rendering (SwiftShader) for WebGL: there is no GPU on a robot's companion computer or in CI.
+        # Software rendering for WebGL: there is no GPU on a robot's companion computer or in CI. Mesa's
+        # llvmpipe (through EGL) draws the rerun viewer about twice as fast as Chromium's own SwiftShader
+        # (3 against 1.5 to 2 frames/s at 1280x720, 10 against 1.5 at 640x360, on two cores).
         self.proc = subprocess.Popen(
             [exe, "--headless=new", "--no-sandbox", "--no-first-run", "--no-default-browser-check",
              "--disable-extensions", "--disable-background-networking", "--disable-sync",
-             "--disable-component-update", "--metrics-recording-only", "--use-angle=swiftshader",
+             "--disable-component-update", "--metrics-recording-only", f"--use-angle={software_gl()}",
              # A page nobody looks at is throttled by default; this one is watched by the test.
              "--disable-renderer-backgrounding", "--disable-background-timer-throttling",
              "--disable-backgrounding-occluded-windows",
