@@ -6,13 +6,13 @@ import numpy as np
 
 
 @numba.njit(cache=True, error_model="numpy")
-def convert_rows(counts, channels, vref, full_scale, zero, per_unit, invert, limit, stops, sensor_flag, to_si, si_offset,
-                 flags, si):
+def convert_rows(counts, channels, vref, full_scale, zero, per_unit, invert, limit, stops, sensor_flag, to_si,
+                 si_offset, flags, si):
     """Fill si (n, 6: acc m/s², gyro rad/s) from counts (n, slots) and OR the saturation flags into flags (n,).
 
     Each channel j reads invert * (count * vref / full_scale - zero) / per_unit (the seed's order of
-    operations; vref and full_scale are 1 on a digital board); a reading beyond limit[j] or a count at an end stop
-    (stops: lowest, highest) sets sensor_flag[j]; then si = readings @ to_si + si_offset.
+    operations; vref and full_scale are 1 on a digital board); a reading beyond limit[j] or a count at an
+    end stop (stops: lowest, highest) sets sensor_flag[j]; then si = readings @ to_si + si_offset.
     """
     m = channels.shape[0]
     reading = np.empty(m)

@@ -1,9 +1,10 @@
 """The viz service: subscribes to imu/** and draws every stream of its device in rerun or Foxglove.
 
 Zenoh callbacks only append (key, payload) to a bounded inbox; one worker thread, waking every
-WAKE_S rather than for each sample, takes it whole, decodes and does every rerun and Foxglove call, so a recording is only ever touched from one thread. The worker
-hands each batch to every outlet (outlets.py): the live view at the display rate, the .rrd file at
-its own rate, each gathering its streams and sending one call per stream per flush.
+WAKE_S rather than for each sample, takes it whole, decodes and does every rerun and Foxglove call,
+so a recording is only ever touched from one thread. The worker hands each batch to every outlet
+(outlets.py): the live view at the display rate, the .rrd file at its own rate, each gathering its
+streams and sending one call per stream per flush.
 """
 
 import argparse
