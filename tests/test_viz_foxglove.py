@@ -63,12 +63,12 @@ def test_the_pipeline_is_served_to_a_foxglove_client(tmp_path):
                 frame = ws.recv(timeout=10)
                 if isinstance(frame, bytes) and frame[0] == MESSAGE_DATA:
                     sub, log_ns = struct.unpack_from("<IQ", frame, 1)
-                    got[subs[sub]["topic"]].append((time.monotonic(), log_ns, frame[13:]))
+                    got[subs[sub]["topic"]].append((time.monotonic(), log_ns, frame[13:], time.time_ns()))
     finally:
         rc, out, err = stop_service(proc, timeout=20)
     assert rc == 0, err[-3000:]
     # JSON samples at the display rate, not the sample rate: 20 Hz envelopes are at most 40 rows/s.
-    cal = [json.loads(p) for _, _, p in got["/calibrated"]]
+    cal = [json.loads(p) for _, _, p, _ in got["/calibrated"]]
     assert set(cal[0]) == {"t_sensor_s", "acc", "gyro"} and set(cal[0]["acc"]) == {"x", "y", "z"}
     assert 9.0 < abs(cal[-1]["acc"]["z"]) + abs(cal[-1]["acc"]["x"]) + abs(cal[-1]["acc"]["y"]) < 30.0  # m/s², ~g
     span = (got["/calibrated"][-1][0] - got["/calibrated"][0][0]) or 1.0
@@ -77,13 +77,13 @@ def test_the_pipeline_is_served_to_a_foxglove_client(tmp_path):
     assert set(angles) == {"t_sensor_s", "roll", "pitch", "axz", "ayz"}
     # The attitude as a frame transform: world -> inertial, a unit quaternion.
     tf = protobuf_fields(got["/tf"][-1][2])
-    frames = {got_tf[3][0].decode() for got_tf in (protobuf_fields(p) for _, _, p in got["/tf"])}
+    frames = {got_tf[3][0].decode() for got_tf in (protobuf_fields(p) for _, _, p, _ in got["/tf"])}
     assert frames == {"inertial", "truth"} and tf[2] == [b"world"]
     q = protobuf_fields(tf[5][0])
     assert abs(sum(q.get(k, [0.0])[0] ** 2 for k in (1, 2, 3, 4)) - 1.0) < 1e-6
-    # Fresh: the newest message was logged within 2 s of its arrival here.
-    _, log_ns, _ = got["/calibrated"][-1]
-    assert abs(time.time_ns() - log_ns) < 5e9
+    # Fresh: the newest message was logged within 5 s of its arrival here (not of now: the stop came since).
+    _, log_ns, _, arrived_ns = got["/calibrated"][-1]
+    assert abs(arrived_ns - log_ns) < 5e9
     log = protobuf_fields(got["/status"][-1][2])
-    names = {protobuf_fields(p)[4][0].decode() for _, _, p in got["/status"]}  # the services that reported
+    names = {protobuf_fields(p)[4][0].decode() for _, _, p, _ in got["/status"]}  # the services that reported
     assert names & {"acquire", "calibrate", "fuse", "viz", "up"} and log[3][0]  # a name and a message
