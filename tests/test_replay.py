@@ -21,6 +21,11 @@ ALGORITHMS = ("starlino", "inertial", "vqf")
 T0 = 1_765_526_400_000_000_000
 
 
+def running(status: dict, services) -> bool:
+    """Whether each service's latest status report says it is running (its subscriptions in place)."""
+    return all(status.get(s, {}).get("state") == "running" for s in services)
+
+
 def _status_watch(session, device):
     status, lock = {}, threading.Lock()
 
@@ -47,7 +52,7 @@ def _run_pipeline(rendezvous, device, path, acquire_args, algorithms=ALGORITHMS,
     procs, common = _pipeline(rendezvous, device, algorithms, calibrate)
     try:
         wanted = {"fuse"} | ({"calibrate"} if calibrate else set())
-        wait_until(lambda: wanted <= status.keys(), 30, what="calibrate and fuse")
+        wait_until(lambda: running(status, wanted), 30, what="calibrate and fuse running")
         acquire = start_service("imubus_acquire", common + acquire_args)
         try:
             acquire.wait(timeout)
@@ -208,7 +213,7 @@ def test_a_consumer_with_a_small_queue_holds_the_replay_back_instead_of_dropping
     procs = [start_service("imubus_calibrate", common + ["--zero-rate-window", "0.5"]),
              start_service("imubus_fuse", common + ["--algorithm", "inertial,vqf", "--queue-batches", "8"])]
     try:
-        wait_until(lambda: {"calibrate", "fuse"} <= status.keys(), 30, what="calibrate and fuse")
+        wait_until(lambda: running(status, {"calibrate", "fuse"}), 30, what="calibrate and fuse running")
         acquire = start_service("imubus_acquire", common + ["--source", "replay", "--input", str(path),
                                                             "--speed", "max", "--window", "4"])
         acquire.wait(120)
@@ -238,7 +243,7 @@ def test_consumers_that_vanish_or_appear_neither_stall_nor_lose_the_replay(rende
     second = None
     key = keys.attitude(device, "starlino")
     try:
-        wait_until(lambda: {"calibrate", "fuse"} <= status.keys(), 30, what="calibrate and fuse")
+        wait_until(lambda: running(status, {"calibrate", "fuse"}), 30, what="calibrate and fuse running")
         started = time.monotonic()
         # A window of 2 at speed 4: a consumer that stops holds the replay within milliseconds.
         acquire = start_service("imubus_acquire", common + [
