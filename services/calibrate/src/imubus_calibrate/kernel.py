@@ -1,5 +1,6 @@
 """The per-sample conversion of counts to SI units, compiled: at a sample per message a chain of numpy
-calls on one row cost far more than its arithmetic (about 70 µs against 3 µs here)."""
+calls on one row costs far more than its arithmetic (Conversion.calibrate_batch of one sample: 69 µs
+with numpy, 16 µs with this loop)."""
 
 import numba
 import numpy as np

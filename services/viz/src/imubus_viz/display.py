@@ -20,6 +20,16 @@ PLOTTED = {
 }
 
 
+def drawable(kind: str, batch: np.ndarray) -> np.ndarray:
+    """Rows a viewer can draw: a finite, non-zero quaternion (and truth's up vector finite); all rows of other kinds."""
+    if kind not in ("attitude", "truth"):
+        return np.ones(len(batch), bool)
+    good = np.all(np.isfinite(batch["q"]), axis=1) & (np.linalg.norm(batch["q"], axis=1) > 0)
+    if kind == "truth":
+        good &= np.all(np.isfinite(batch["up"]), axis=1)
+    return good
+
+
 def buckets(t_sensor_ns: np.ndarray, rate_hz: float) -> np.ndarray:
     """The bucket number of each sensor time (ns) at rate_hz buckets per second."""
     return np.floor_divide(np.asarray(t_sensor_ns, np.int64), int(round(1e9 / rate_hz)))

@@ -24,23 +24,21 @@ class RerunDrawer:
         self.rec, self._layout, self.window_s = rec, layout, window_s
         self.mapper = RerunMapper(rec)
 
-    def draw(self, kind: str, name: str | None, batch: np.ndarray) -> tuple[int, int]:
-        """One stream's rows; returns (written, skipped for a non-finite quaternion)."""
+    def draw(self, kind: str, name: str | None, batch: np.ndarray) -> None:
+        """One stream's rows (unusable ones already taken out by the dispatcher, display.drawable)."""
         m = self.mapper
         before = (len(m.algorithms), m.has_truth)
-        skipped = 0
         if kind == "raw":
-            written = m.raw(batch)
+            m.raw(batch)
         elif kind == "calibrated":
-            written = m.calibrated(batch)
+            m.calibrated(batch)
         elif kind == "attitude":
-            written, skipped = m.attitude(name, batch)
+            m.attitude(name, batch)
         else:
-            written, skipped = m.truth(batch)
+            m.truth(batch)
         if (len(m.algorithms), m.has_truth) != before:
             # A new stream: extend the layout with its views.
             self.rec.send_blueprint(self._layout.blueprint(m.algorithms, m.has_truth, self.window_s))
-        return written, skipped
 
     def status(self, service: str, report: dict) -> None:
         """One JSON status report of a service."""

@@ -27,6 +27,7 @@ import zenoh
 from imubus_contract import codec, keys, messages
 from imubus_contract.service import Service, make_parser, port_number, positive_float
 
+from . import display
 from .outlets import FILE_GATHER_S, LIVE_GATHER_S, Outlet, RerunDrawer
 
 MODES = ("auto", "spawn", "web", "grpc", "save", "foxglove")
@@ -235,7 +236,8 @@ def open_outputs(args, log) -> Outputs:
         out.outlets.append(Outlet("live", RerunDrawer(live, args.plot_window), args.display_rate, LIVE_GATHER_S))
     if args.rrd:
         out.rrd = args.rrd
-        out.outlets.append(Outlet("rrd", RerunDrawer(recording(rr.FileSink(args.rrd)), args.plot_window), args.rrd_rate, FILE_GATHER_S))
+        out.outlets.append(Outlet("rrd", RerunDrawer(recording(rr.FileSink(args.rrd)), args.plot_window),
+                                  args.rrd_rate, FILE_GATHER_S))
     log.info("mode %s at %g Hz%s", mode, args.display_rate,
              f", also writing {args.rrd} at {args.rrd_rate or 'full'} Hz" if args.rrd else "")
     return out
@@ -345,7 +347,7 @@ class Dispatcher:
             batch, errors = codec.decode_many(payloads, _KINDS[kind])
             for e in errors:
                 self.svc.drop("decode", f"{kind}{'/' + name if name else ''}: {e}")
-            good = _finite(kind, batch)
+            good = display.drawable(kind, batch)
             skipped = len(batch) - int(np.count_nonzero(good))
             if skipped:
                 self.svc.drop("nonfinite", f"{kind}{'/' + name if name else ''}: {skipped} samples with a "
@@ -372,16 +374,6 @@ class Dispatcher:
                 outlet.drawer.draw(kind, name, rows)
             except Exception as e:  # one bad stream must not end the drawing
                 self.svc.drop("render", f"{kind} ({outlet.name}): {type(e).__name__}: {e}")
-
-
-def _finite(kind: str, batch: np.ndarray) -> np.ndarray:
-    """Rows whose quaternion (and truth's up vector) is finite and non-zero; all rows of other kinds."""
-    if kind not in ("attitude", "truth"):
-        return np.ones(len(batch), bool)
-    good = np.all(np.isfinite(batch["q"]), axis=1) & (np.linalg.norm(batch["q"], axis=1) > 0)
-    if kind == "truth":
-        good &= np.all(np.isfinite(batch["up"]), axis=1)
-    return good
 
 
 class Inbox:

@@ -56,8 +56,8 @@ class FoxgloveDrawer:
             ch = self._channels[topic] = self._fg.Channel(topic, schema=SCHEMAS[schema_of], context=self.context)
         return ch
 
-    def draw(self, kind: str, name: str | None, batch: np.ndarray) -> tuple[int, int]:
-        """One stream's rows as one message each; returns (written, 0)."""
+    def draw(self, kind: str, name: str | None, batch: np.ndarray) -> None:
+        """One stream's rows as one message each."""
         t_s = (batch["t_sensor_ns"].astype(np.int64) / 1e9).tolist()
         log_ns = batch["t_host_ns"].astype(np.int64).tolist()
         if kind == "raw":
@@ -80,7 +80,6 @@ class FoxgloveDrawer:
             for t, ns, r, p in zip(t_s, log_ns, np.degrees(roll).tolist(), np.degrees(pitch).tolist()):
                 ch.log({"t_sensor_s": t, "roll": r, "pitch": p}, log_time=ns)
             self._transforms("truth", batch["q"], batch["t_host_ns"])
-        return len(batch), 0
 
     def _transforms(self, child: str, q_wxyz: np.ndarray, t_host_ns: np.ndarray) -> None:
         from foxglove.messages import FrameTransform, Quaternion, Timestamp, Vector3

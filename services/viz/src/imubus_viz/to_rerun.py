@@ -25,6 +25,8 @@ import rerun as rr
 
 from imubus_contract import frames, messages
 
+from .display import drawable
+
 RAW, CALIBRATED, ATTITUDE, TRUTH, STATUS = "raw", "calibrated", "attitude", "truth", "status"
 ACC, GYRO = "acc", "gyro"
 RAW_CHANNELS = ("AdcRx", "AdcRy", "AdcRz", "AdcGyroXZ", "AdcGyroYZ", "AdcGyroZ")
@@ -106,7 +108,7 @@ class RerunMapper:
 
     def attitude(self, algorithm: str, batch: np.ndarray) -> tuple[int, int]:
         """One algorithm's attitude; returns (written, skipped) where skipped rows had a non-finite quaternion."""
-        good = np.all(np.isfinite(batch["q"]), axis=1) & (np.linalg.norm(batch["q"], axis=1) > 0)
+        good = drawable("attitude", batch)
         batch, skipped = batch[good], int(np.count_nonzero(~good))
         if not len(batch):
             return 0, skipped
@@ -123,8 +125,7 @@ class RerunMapper:
 
     def truth(self, batch: np.ndarray) -> tuple[int, int]:
         """Ground truth; returns (written, skipped) where skipped rows had a non-finite quaternion."""
-        good = np.all(np.isfinite(batch["q"]), axis=1) & np.all(np.isfinite(batch["up"]), axis=1) \
-            & (np.linalg.norm(batch["q"], axis=1) > 0)
+        good = drawable("truth", batch)
         batch, skipped = batch[good], int(np.count_nonzero(~good))
         if not len(batch):
             return 0, skipped
