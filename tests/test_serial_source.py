@@ -153,12 +153,17 @@ def test_link_waits_for_the_port_reconnects_after_an_unplug_and_stops_promptly(t
 class _Pieces:
     """A port holding a backlog that it hands over a piece at a time, as a tty does (4 KB)."""
 
-    def __init__(self, data: bytes, piece: int):
-        self.data, self.piece = data, piece
+    def __init__(self, data: bytes, piece: int, vanish: bool = False):
+        self.data, self.piece, self.vanish = data, piece, vanish
 
     @property
     def in_waiting(self) -> int:
+        if self.vanish and not self.data:
+            raise OSError(5, "Input/output error")  # as a pty's slave once its master has closed
         return min(len(self.data), self.piece)
+
+    def close(self) -> None:
+        pass
 
     def read(self, n: int) -> bytes:
         out, self.data = self.data[:n], self.data[n:]
@@ -171,6 +176,14 @@ def test_link_takes_all_that_is_waiting_in_one_read_up_to_max_chunk():
     sl._serial = _Pieces(backlog, 4095)
     stop = threading.Event()
     assert sl.read(stop) == backlog[:MAX_CHUNK] and sl.read(stop) == backlog[MAX_CHUNK:]
+
+
+def test_the_bytes_read_just_before_the_device_vanishes_are_kept():
+    # A device that sends its last bytes and unplugs at once: they were read before the port failed.
+    sl = SerialLink("/dev/null", 115200)
+    sl._serial = _Pieces(b"last samples", 4, vanish=True)
+    stop = threading.Event()
+    assert sl.read(stop) == b"last samples" and sl.state == "disconnected" and sl.outages == 1
 
 
 def test_source_reads_a_pyserial_url(tmp_path):

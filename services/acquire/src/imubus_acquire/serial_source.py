@@ -73,18 +73,20 @@ class SerialLink:
         """
         if self._serial is None and not self._try_open(stop):
             return None
+        data = b""
         try:
             data = self._serial.read(1)  # waits up to the read timeout for the first byte
             # A tty hands a backlog over 4 KB at a time: take all that is waiting, so the samples of
             # one flush reach the timeline as one read and are placed back from its arrival.
             while data and len(data) < MAX_CHUNK and (waiting := self._serial.in_waiting):
                 data += self._serial.read(min(waiting, MAX_CHUNK - len(data)))
-            return data
         except (serial.SerialException, OSError) as e:
             # pyserial on Linux: an unplugged device (or a closed pty) reads as "ready but no data"
             # (SerialException) or EIO; in_waiting raises a bare OSError.
             self._lost(e)
-            return None
+            # What was read before the device vanished is its last samples: they still count.
+            return data or None
+        return data
 
     def close(self) -> None:
         """Close the port, if open."""
