@@ -12,15 +12,15 @@ RATE_HZ = 100.0
 
 
 def samples(seconds, bias_dps=(0.5, 0.0, 0.0), rotation_dps=0.0, axis=0, t0=0.0, up0=(0.0, 0.0, 1.0),
-            gyro_noise_dps=0.2, acc_noise_g=0.005, seed=0):
+            gyro_noise_dps=0.2, acc_noise_g=0.005, seed=0, rate_hz=RATE_HZ):
     """(t s, gyro rad/s, acc m/s²) of a sensor turning at rotation_dps about body `axis` (0 rest).
 
     The gyro reads the rotation plus the bias plus white noise; the accelerometer reads gravity,
     whose direction in the sensor frame turns the other way, plus white noise.
     """
     rng = np.random.default_rng(seed)
-    n = int(round(seconds * RATE_HZ))
-    t = t0 + np.arange(n) / RATE_HZ
+    n = int(round(seconds * rate_hz))
+    t = t0 + np.arange(n) / rate_hz
     w = np.zeros(3)
     w[axis] = rotation_dps * DEG
     gyro = w + (np.asarray(bias_dps) + rng.normal(0, gyro_noise_dps, (n, 3))) * DEG
@@ -71,6 +71,17 @@ def test_the_result_does_not_depend_on_batching():
     out_b, _ = feed(b, t, gyro, acc, batch=37)
     np.testing.assert_array_equal(out_a, out_b)
     assert a.bias_dps == b.bias_dps and a.updates == b.updates > 0
+
+
+def test_at_1_khz_it_converges_as_at_100_hz_whatever_the_batching():
+    # A window of 1000 samples and a second of increments waiting: more than the buffers start with.
+    t, gyro, acc = samples(30.0, bias_dps=(0.5, -0.3, 0.2), rate_hz=1000.0)
+    a, b = BiasTracker(), BiasTracker()
+    out_a, history = feed(a, t, gyro, acc, batch=100)
+    out_b, _ = feed(b, t, gyro, acc, batch=1)
+    np.testing.assert_array_equal(out_a, out_b)
+    assert np.all(history[:40] == 0.0)  # rest_s + confirm_s, as at 100 Hz
+    assert np.abs(np.array(a.bias_dps) - [0.5, -0.3, 0.2]).max() < 0.05 and a.state == "tracking"
 
 
 @pytest.mark.parametrize("axis", [0, 1])

@@ -17,9 +17,10 @@ from imubus_calibrate.convert import Conversion
 from imubus_calibrate.options import still_limits
 from imubus_calibrate.profiles import load_profile
 from imubus_calibrate.service import LiveCalibration
-from imubus_calibrate.stillness import RestWatch, StillLimits, WindowSplitter, assess
+from imubus_calibrate.stillness import StillLimits, WindowSplitter, assess
 from imubus_calibrate.zero_rate import ZeroRateMeter, rest_inputs
 from imubus_contract import messages
+from imubus_contract.units import DEG, STANDARD_GRAVITY as G
 
 P = load_profile("acc_gyro")
 RATE_HZ = 100.0
@@ -202,20 +203,29 @@ def test_the_limits_decide_for_every_user():
     assert ZeroRateMeter(P).feed(t[:100], counts[:100])[0].reason == first.reason != ""
 
 
-def test_the_rest_watch_is_assess_over_the_last_window():
+def test_the_bias_tracker_assesses_the_last_window_ten_times_a_window():
     t, counts = steady_then_rest(rotate_s=1.5, rest_s=2.0)
-    acc_g, gyro = rest_inputs(counts, Conversion(P))
-    watch = RestWatch()
-    seen = [(i, w) for i, (ti, a, g) in enumerate(zip(t, acc_g.tolist(), gyro.tolist()))
-            if (w := watch.push(ti, a, g)) is not None]
+    _, gyro_si, acc_si = calibrated(t, counts)
+    acc_g, gyro = acc_si / G, gyro_si[:, :2] / DEG  # what the rest test sees: the x and y gyro
+    tracker = BiasTracker(axes=(True, True, False))
+    seen = []
+    for i in range(len(t)):
+        before = tracker.window
+        tracker.update(t[i:i + 1], gyro_si[i:i + 1], acc_si[i:i + 1])
+        if tracker.window is not before:
+            seen.append((i, tracker.window))
     # Ten assessments per window once the first is full, each of exactly the last 1 s of samples.
     assert [i for i, _ in seen[:3]] == [99, 109, 119]
     for i, w in seen:
-        expected = assess(t[i - 99:i + 1], acc_g[i - 99:i + 1], gyro[i - 99:i + 1], StillLimits())
+        expected = assess(t[i - 99:i + 1], acc_g[i - 99:i + 1], gyro[i - 99:i + 1], StillLimits(), ["x", "y"])
         assert w.n == 100 and w.reason == expected.reason
     assert not seen[0][1].still and seen[-1][1].still
-    watch.restart()
-    assert watch.push(t[0], acc_g[0].tolist(), gyro[0].tolist()) is None
+    # A gap starts the window again: the next assessment comes a whole window after it.
+    tracker.update(t[-1:] + 10.0, gyro_si[-1:], acc_si[-1:])
+    assert tracker.reason == "a time step of 10 s"
+    for k in range(98):
+        tracker.update(t[-1:] + 10.01 + k / 100, gyro_si[-1:], acc_si[-1:])
+    assert tracker.window is seen[-1][1] and tracker.reason.startswith("less than 1 s of samples")
 
 
 def test_the_command_line_sets_one_rest_test():

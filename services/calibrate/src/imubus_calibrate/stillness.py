@@ -14,7 +14,6 @@ rotating if its direction turns, else accelerating (|acc| is off). Still windows
 mean directions agree form a still run: one position of the device.
 """
 
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -201,38 +200,6 @@ class WindowSplitter:
             t, acc, gyro = t[j + 1:], acc[j + 1:], gyro[j + 1:]
         self._t, self._acc, self._gyro = t, acc, gyro
         return out
-
-
-class RestWatch:
-    """The streaming form of assess: the last window_s of samples, assessed again every tenth of a window.
-
-    push adds one sample and returns the new Window when it assesses (None otherwise; the last
-    Window stands in between). restart forgets the samples: a window never spans a gap.
-    """
-
-    HOPS = 10  # assessments per window: a motion shows a tenth of a window late at most, at a tenth of the cost
-
-    def __init__(self, limits: StillLimits = StillLimits(), names=None):
-        self.limits = limits
-        self.names = names
-        self.restart()
-
-    def restart(self) -> None:
-        """Forget the samples (after a gap, a step back in time or a bad sample)."""
-        self._samples = deque()  # (t s, ax, ay, az g, gyro deg/s...) rows, oldest first
-        self._next_t = -np.inf  # sensor time of the next assessment
-
-    def push(self, t: float, acc_g, gyro_dps) -> Window | None:
-        """One sample (t s, acc g (3,), gyro deg/s (k,)); the window ending here if assessed now."""
-        s, window_s = self._samples, self.limits.window_s
-        s.append((t, *acc_g, *gyro_dps))
-        while len(s) > 2 and covers(s[1][0], t, len(s) - 1, window_s):
-            s.popleft()  # the newer samples alone fill the window
-        if t < self._next_t or len(s) < 2 or not covers(s[0][0], t, len(s), window_s):
-            return None
-        self._next_t = t + window_s / self.HOPS * (1 - _EPS)
-        rows = np.array(s)
-        return assess(rows[:, 0], rows[:, 1:4], rows[:, 4:], self.limits, self.names)
 
 
 @dataclass(frozen=True)
