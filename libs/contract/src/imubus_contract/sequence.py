@@ -1,5 +1,6 @@
 """Following one input stream's seq: samples missing before each sample, and where the stream restarted."""
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,6 +19,15 @@ class Seen:
     in_order: bool = False  # every sample follows the one before it by one: nothing to flag
 
 
+@functools.lru_cache(maxsize=64)
+def in_order(n: int) -> Seen:
+    """What a batch of n samples that just goes on shows: one shared, read-only answer per size (the usual
+    batch, thousands of times a second)."""
+    nothing = np.zeros(n, bool)
+    nothing.flags.writeable = False
+    return Seen(nothing, nothing, 0, 0, True)
+
+
 class SeqWatch:
     """Feed each batch of one stream; tells which samples follow a hole in seq and which begin a restart.
 
@@ -33,10 +43,10 @@ class SeqWatch:
         """What one batch's seq (u8) and flags (u4) show."""
         n = len(seq)
         if not n:
-            return Seen(np.zeros(0, bool), np.zeros(0, bool), 0, 0, True)
+            return in_order(0)
         if self._follows_on(seq, flags):  # the usual batch: checked in a few scalar steps
             self.last = int(seq[-1])
-            return Seen(np.zeros(n, bool), np.zeros(n, bool), 0, 0, True)
+            return in_order(n)
         seq = np.asarray(seq).astype(np.int64)
         prev = np.empty_like(seq)
         prev[1:] = seq[:-1]
