@@ -127,10 +127,7 @@ class Consumers:
         service = str(sample.key_expr).rsplit("/", 1)[-1]
         with self.cond:
             if sample.kind == zenoh.SampleKind.PUT:
-                self.alive.add(service)
-                if service == "calibrate":
-                    for other in list(self.offered):
-                        self._apply(other)  # fuse's keys, offered before calibrate was seen, now count
+                self._arrived(service)
             else:
                 self.alive.discard(service)
                 self.reported.discard(service)
@@ -146,11 +143,30 @@ class Consumers:
                     self.svc.log.info("%s is gone: not waiting for %s", service, ", ".join(sorted(gone)))
             self.cond.notify_all()
 
+    def _arrived(self, service: str) -> None:
+        """A service is alive (call with the lock held)."""
+        self.alive.add(service)
+        if service == "calibrate":
+            for other in list(self.offered):
+                self._apply(other)  # fuse's keys, offered before calibrate was seen, now count
+
     # -- for the publishing loop --------------------------------------------------------------------
     def discover(self, timeout_s: float, stop: threading.Event) -> None:
-        """Wait (up to timeout_s) for the status of every service alive, so their keys are known first."""
+        """Wait (up to timeout_s) for the status of every service alive, so their keys are known first.
+
+        Who is alive is asked first: the liveliness subscriber's history may still be on its way, and
+        a replay that started before it knew of fuse or calibrate would flood their queues.
+        """
         deadline = time.monotonic() + timeout_s
+        try:
+            replies = self.svc.session.liveliness().get(keys.alive(self.svc.device, keys.ANY), timeout=timeout_s)
+            present = {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None}
+        except zenoh.ZError as e:
+            self.svc.log.warning("flow control: cannot ask which services are alive (%s)", e)
+            present = set()
         with self.cond:
+            for service in present - self.alive:
+                self._arrived(service)
             while not stop.is_set() and time.monotonic() < deadline:
                 if not (self.alive - {self.svc.name}) - self.reported:
                     break
