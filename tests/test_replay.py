@@ -3,16 +3,21 @@ sample for sample at any speed, replay keeps the recorded timing at --speed 1 an
 loses nothing."""
 
 import json
+import logging
 import subprocess
 import sys
 import threading
 import time
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import zenoh
 
 from bus_recorder import BusRecorder, recorded
-from conftest import free_port, start_service, stop_service, wait_until
+from conftest import free_port, peer_config, start_service, stop_service, wait_until
+from imubus_acquire.flow import FlowGate
+from imubus_acquire.replay import Consumers
 from imubus_acquire.sim import Simulator
 from imubus_contract import codec, keys, recording
 from imubus_contract.messages import GAP, RESTART, Kind
@@ -229,6 +234,39 @@ def test_a_consumer_with_a_small_queue_holds_the_replay_back_instead_of_dropping
         assert rec.records(keys.attitude(device, alg))["seq"].tolist() == list(range(20_000)), alg
     fuse = status["fuse"]["counters"]
     assert not any(k.startswith("dropped") and v for k, v in fuse.items()), fuse
+
+
+def test_flow_control_knows_the_services_alive_before_the_liveliness_history_arrives(rendezvous, monkeypatch):
+    # calibrate and fuse are up (tokens and status on the bus) when the replay starts; its liveliness
+    # subscriber's history has not come yet (here: never). Started then, the replay must still wait for them.
+    device, bus = "early", rendezvous.session
+    tokens = [bus.liveliness().declare_token(keys.alive(device, name)) for name in ("calibrate", "fuse")]
+    fuse_key = keys.attitude(device, "inertial")
+    reports = {"calibrate": {"service": "calibrate", "state": "running", "detail": {}},
+               "fuse": {"service": "fuse", "state": "running",
+                        "detail": {"algorithms": {"inertial": {"key": fuse_key, "state": "running"}}}}}
+    stop = threading.Event()
+
+    def report():
+        while not stop.wait(0.1):
+            for name, body in reports.items():
+                bus.put(keys.status(device, name), json.dumps(body))
+
+    threading.Thread(target=report, daemon=True).start()
+    monkeypatch.setattr(Consumers, "_on_alive", lambda self, sample: None)
+    zs = zenoh.open(peer_config([], [rendezvous.endpoint]))
+    svc = SimpleNamespace(session=zs, device=device, name="acquire", log=logging.getLogger("test"),
+                          count=lambda *a: None)
+    consumers = Consumers(svc, FlowGate(4, 30.0), "raw")
+    try:
+        consumers.discover(5.0, threading.Event())
+        assert set(consumers.gate.consumers) == {fuse_key, keys.calibrated(device)}
+    finally:
+        stop.set()
+        consumers.close()
+        zs.close()
+        for t in tokens:
+            t.undeclare()
 
 
 def test_consumers_that_vanish_or_appear_neither_stall_nor_lose_the_replay(rendezvous, tmp_path):
