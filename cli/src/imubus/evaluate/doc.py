@@ -14,9 +14,9 @@ _NOTES = re.compile(r"<!-- notes:(?P<key>[A-Za-z0-9_.-]+) -->\n(?P<body>.*?)<!--
 
 INTRO = """\
 Every algorithm is one file in `services/fuse/src/imubus_fuse/filters/` with a parameters dataclass
-and a class with the common interface (`filters/base.py`: `update()` one sample, `run_batch()` many);
-registering it makes it available to the fuse service, `imubus-fuse --input` (offline), `imubus eval`
-and the conformance tests. All are 6D filters (accelerometer + gyro, no magnetometer): they estimate
+and a class with the common interface (`filters/base.py`: `update()` one sample, `run_batch()` many,
+which a filter implements as `run_samples()` on input records); registering it makes it available to
+the fuse service, `imubus-fuse --input` (offline), `imubus eval` and the conformance tests. All are 6D filters (accelerometer + gyro, no magnetometer): they estimate
 the direction of gravity ("up", the seed's Rest) and have no yaw reference.
 
 Every sample goes through one driver (`filters/driver.py`): the input guard (non-finite or absurd

@@ -9,7 +9,7 @@ from imubus_contract import messages
 from imubus_contract.messages import (ACC_SATURATED, GAP, GYRO_SATURATED, GYRO_Z_ABSENT, HAS_BIAS,
                                       INPUT_REJECTED, RESTART, ZERO_RATE_UNCALIBRATED)
 
-from .filters.base import Filter
+from .filters.base import SAMPLE, Filter
 from .filters.geometry import kernel
 
 # Input flags that still describe the attitude computed from the sample, so they are passed on.
@@ -78,19 +78,19 @@ class Runner:
         return Result(*(np.concatenate([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(Result)))
 
     def _segment(self, t, gyro, acc, in_flags) -> Result:
-        """run() over samples of one calibration: the filter's run_batch (update() per sample, at compiled
+        """run() over samples of one calibration: the filter's run_samples (update() per sample, at compiled
         speed), given dt since the previous sample and which readings to trust."""
         t = np.asarray(t)
         n = len(t)
         in_flags = np.zeros(n, dtype=np.uint32) if in_flags is None else np.asarray(in_flags, dtype=np.uint32)
         if self._t_last is None and n and in_flags[0] & GYRO_Z_ABSENT:
             self._without_z_gyro()
-        dt, acc_ok, gyro_ok = np.empty(n), np.empty(n, dtype=np.bool_), np.empty(n, dtype=np.bool_)
+        inp = np.empty(n, dtype=SAMPLE)
         if n:
             t_last = t[0] if self._t_last is None else t.dtype.type(self._t_last)
-            _inputs(t, t_last, 1e-9 if t.dtype.kind in "iu" else 1.0, in_flags, dt, acc_ok, gyro_ok)
-        out = self.filter.run_batch(np.asarray(gyro, dtype=float).reshape(n, 3),
-                                    np.asarray(acc, dtype=float).reshape(n, 3), dt, acc_ok, gyro_ok)
+            _inputs(t, t_last, 1e-9 if t.dtype.kind in "iu" else 1.0, in_flags,
+                    np.asarray(gyro, dtype=float).reshape(n, 3), np.asarray(acc, dtype=float).reshape(n, 3), inp)
+        out = self.filter.run_samples(inp)
         flags = np.asarray(out.flags, dtype=np.uint32)
         bias = np.zeros((n, 3))
         last = _outputs(flags, bias if out.bias is None else np.asarray(out.bias, dtype=np.float64), bias)
@@ -119,15 +119,18 @@ def _changes(values, before):
 
 
 @kernel
-def _inputs(t, t_last, scale, flags, dt, acc_ok, gyro_ok):
-    """dt[i] = (t[i] - the time before it) * scale, s (t_last before the first), and which readings
-    the filter may trust: not a saturated accelerometer, not a saturated gyro."""
+def _inputs(t, t_last, scale, flags, gyro, acc, inp):
+    """The filter's SAMPLE records: the readings, dt = (t[i] - the time before it) * scale, s (t_last before
+    the first), and which readings it may trust: not a saturated accelerometer, not a saturated gyro."""
     before = t_last
     for i in range(len(t)):
-        dt[i] = (t[i] - before) * scale
+        r = inp[i]
+        for k in range(3):
+            r.gyro[k], r.acc[k] = gyro[i, k], acc[i, k]
+        r.dt = (t[i] - before) * scale
         before = t[i]
-        acc_ok[i] = (flags[i] & ACC_SATURATED) == 0
-        gyro_ok[i] = (flags[i] & GYRO_SATURATED) == 0
+        r.acc_ok = 1.0 if (flags[i] & ACC_SATURATED) == 0 else 0.0
+        r.gyro_ok = 1.0 if (flags[i] & GYRO_SATURATED) == 0 else 0.0
 
 
 @kernel

@@ -15,6 +15,22 @@ REASONS = ("gyro_nonfinite", "acc_nonfinite", "acc_zero", "acc_absurd", "gyro_ab
 UP = (0.0, 0.0, 1.0)  # the output before the first usable accelerometer sample
 IDENTITY = (1.0, 0.0, 0.0, 0.0)
 
+# One sample in, as every filter takes it (run_samples); all float64, so that update() fills it as one flat array.
+SAMPLE = np.dtype([("gyro", "<f8", 3), ("acc", "<f8", 3), ("dt", "<f8"), ("acc_ok", "<f8"), ("gyro_ok", "<f8")])
+
+
+def samples(gyro, acc, dt, acc_trusted=None, gyro_trusted=None) -> np.ndarray:
+    """n SAMPLE records from the arrays of run_batch (None: trusted)."""
+    dt = np.asarray(dt, dtype=np.float64).reshape(-1)
+    n = len(dt)
+    inp = np.empty(n, dtype=SAMPLE)
+    inp["gyro"] = np.asarray(gyro, dtype=np.float64).reshape(n, 3)
+    inp["acc"] = np.asarray(acc, dtype=np.float64).reshape(n, 3)
+    inp["dt"] = dt
+    inp["acc_ok"] = 1.0 if acc_trusted is None else np.asarray(acc_trusted, dtype=bool).reshape(n)
+    inp["gyro_ok"] = 1.0 if gyro_trusted is None else np.asarray(gyro_trusted, dtype=bool).reshape(n)
+    return inp
+
 
 class ParamError(ValueError):
     """A parameter name or value that the algorithm does not accept."""
@@ -127,7 +143,8 @@ class Batch:
 
 
 class Filter:
-    """A 6D attitude filter: run_batch() many samples or update() one; read up, quaternion and bias.
+    """A 6D attitude filter: run_batch() many samples (run_samples() on records) or update() one; read up,
+    quaternion and bias.
 
     Two kinds implement it: driver.KernelFilter (the state is a typed record moved by compiled code)
     and library.LibraryFilter (the state lives in a library stepped from Python). Both put every
@@ -187,6 +204,10 @@ class Filter:
         gyro_trusted False (a saturated gyro): the gyro does not move the state, the accelerometer
         alone corrects it (GYRO_SKIPPED). None: all trusted. The state carries over to the next call.
         """
+        return self.run_samples(samples(gyro, acc, dt, acc_trusted, gyro_trusted))
+
+    def run_samples(self, inp: np.ndarray) -> Batch:
+        """run_batch on n SAMPLE records (acc_ok, gyro_ok: 1.0 trusted, 0.0 not), as the live service builds them."""
         raise NotImplementedError
 
     def update(self, gyro, acc, dt: float, acc_trusted: bool = True, gyro_trusted: bool = True) -> int:

@@ -30,14 +30,13 @@ import numba
 import numpy as np
 from imubus_contract.messages import ACC_IGNORED, GAP, GYRO_SKIPPED, HAS_BIAS, INPUT_REJECTED
 
-from .base import IDENTITY, REASONS, UP, Batch, Filter, ParamError
+from .base import IDENTITY, REASONS, SAMPLE, UP, Batch, Filter, ParamError
 from .geometry import kernel, norm3
 
 MAX_ACC = 1000.0  # m/s²; a larger reading is a broken sample, not a motion (about 100 g)
 MAX_GYRO = 100.0  # rad/s; about 5700 deg/s, far beyond any gyro's range
 
-# One sample in and out; every field float64 so that update() fills and reads them as one flat array.
-SAMPLE = np.dtype([("gyro", "<f8", 3), ("acc", "<f8", 3), ("dt", "<f8"), ("acc_ok", "<f8"), ("gyro_ok", "<f8")])
+# One sample out; every field float64 so that update() reads it as one flat array.
 OUTPUT = np.dtype([("up", "<f8", 3), ("q", "<f8", 4), ("bias", "<f8", 3), ("flags", "<f8")])
 
 # What the guard decides for a sample.
@@ -47,19 +46,6 @@ _ACC_NONFINITE, _ACC_ZERO = REASONS.index("acc_nonfinite"), REASONS.index("acc_z
 _ACC_ABSURD = REASONS.index("acc_absurd")
 _TIME, _TIME_JUMP = REASONS.index("time_not_increasing"), REASONS.index("time_jump")
 _NUMERIC = REASONS.index("numeric")
-
-
-def samples(gyro, acc, dt, acc_trusted=None, gyro_trusted=None) -> np.ndarray:
-    """n SAMPLE records from the arrays of run_batch (None: trusted)."""
-    dt = np.asarray(dt, dtype=np.float64).reshape(-1)
-    n = len(dt)
-    inp = np.empty(n, dtype=SAMPLE)
-    inp["gyro"] = np.asarray(gyro, dtype=np.float64).reshape(n, 3)
-    inp["acc"] = np.asarray(acc, dtype=np.float64).reshape(n, 3)
-    inp["dt"] = dt
-    inp["acc_ok"] = 1.0 if acc_trusted is None else np.asarray(acc_trusted, dtype=bool).reshape(n)
-    inp["gyro_ok"] = 1.0 if gyro_trusted is None else np.asarray(gyro_trusted, dtype=bool).reshape(n)
-    return inp
 
 
 # -- the guard ---------------------------------------------------------------------------------------
@@ -311,14 +297,9 @@ class KernelFilter(Filter):
         # run_batch on one sample without building arrays: the cost of one live sample.
         self._in_flat[:] = (gyro[0], gyro[1], gyro[2], acc[0], acc[1], acc[2], dt, acc_trusted, gyro_trusted)
         type(self)._loop(self._s, self._flat, self._fresh, self._p, self._in, self._out, self._counts)
-        o = self._out_flat.tolist()
-        self._up, self._q = (o[0], o[1], o[2]), (o[3], o[4], o[5], o[6])
-        if self.has_bias:
-            self._bias = (o[7], o[8], o[9])
-        return int(o[10])
+        return self._keep()
 
-    def run_batch(self, gyro, acc, dt, acc_trusted=None, gyro_trusted=None) -> Batch:
-        inp = samples(gyro, acc, dt, acc_trusted, gyro_trusted)
+    def run_samples(self, inp) -> Batch:
         out = np.empty(len(inp), dtype=OUTPUT)
         type(self)._loop(self._s, self._flat, self._fresh, self._p, inp, out, self._counts)
         if len(out):
@@ -326,8 +307,13 @@ class KernelFilter(Filter):
         return Batch(up=out["up"], q=out["q"], bias=out["bias"] if self.has_bias else None,
                      flags=out["flags"].astype(np.uint32))
 
-    def _keep(self, o) -> None:
-        """The outputs of the last sample (an OUTPUT record) as the filter's up, quaternion and bias."""
-        self._up, self._q = tuple(o["up"].tolist()), tuple(o["q"].tolist())
+    def _keep(self, o=None) -> int:
+        """The outputs of the last sample (an OUTPUT record; default: update()'s) as the filter's up, quaternion
+        and bias; its flags."""
+        if o is not None:
+            self._out[0] = o
+        v = self._out_flat.tolist()  # one call: a record's fields one by one cost more than a batch's step
+        self._up, self._q = (v[0], v[1], v[2]), (v[3], v[4], v[5], v[6])
         if self.has_bias:
-            self._bias = tuple(o["bias"].tolist())
+            self._bias = (v[7], v[8], v[9])
+        return int(v[10])

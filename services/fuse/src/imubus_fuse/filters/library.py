@@ -4,7 +4,7 @@ import numpy as np
 from imubus_contract.messages import INPUT_REJECTED
 
 from . import driver
-from .base import IDENTITY, REASONS, UP, Batch, Filter, is_unit
+from .base import IDENTITY, REASONS, SAMPLE, UP, Batch, Filter, is_unit
 
 _NUMERIC = REASONS.index("numeric")
 _NO_BIAS = (0.0, 0.0, 0.0)
@@ -24,7 +24,7 @@ class LibraryFilter(Filter):
         self._initialised = False
         self._q, self._up = IDENTITY, UP
         self._bias = _NO_BIAS if self.has_bias else None
-        self._in = np.zeros(1, dtype=driver.SAMPLE)  # update()'s one sample
+        self._in = np.zeros(1, dtype=SAMPLE)  # update()'s one sample
         self._in_flat = self._in.view(np.float64)
         # Load the compiled guard now, not when the first sample arrives: an all-untrusted sample
         # that nothing initialised waits, and no batch at all, change and count nothing.
@@ -57,8 +57,7 @@ class LibraryFilter(Filter):
             self._initialised = action >= driver.INIT
         return self._one(action, gyro if gyro_trusted else None, acc if acc_trusted else None, dt_eff, flags)
 
-    def run_batch(self, gyro, acc, dt, acc_trusted=None, gyro_trusted=None) -> Batch:
-        inp = driver.samples(gyro, acc, dt, acc_trusted, gyro_trusted)
+    def run_samples(self, inp) -> Batch:
         n = len(inp)
         action, dt_eff, flags = np.empty(n, dtype=np.int64), np.empty(n), np.empty(n, dtype=np.int64)
         self._initialised = bool(driver.decide(inp, self._initialised, self.params.max_dt, self.has_bias,

@@ -49,8 +49,7 @@ class OfflineFilter(Filter):
         """q (m, 4), up (m, 3), bias (m, 3) for the m samples of one segment."""
         raise NotImplementedError
 
-    def run_batch(self, gyro, acc, dt, acc_trusted=None, gyro_trusted=None) -> Batch:
-        inp = driver.samples(gyro, acc, dt, acc_trusted, gyro_trusted)
+    def run_samples(self, inp) -> Batch:
         n = len(inp)
         action, dt_eff, flags = np.empty(n, dtype=np.int64), np.empty(n), np.empty(n, dtype=np.int64)
         self._initialised = bool(driver.decide(inp, False, self.params.max_dt, True, self._counts, action, dt_eff,
