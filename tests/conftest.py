@@ -5,6 +5,7 @@ import importlib.util
 import json
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -95,6 +96,38 @@ def start_script(path: Path, args: list[str]) -> subprocess.Popen:
     """Start `python path args` (a program outside the installed packages) with its output captured."""
     return subprocess.Popen([sys.executable, str(path), *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
+
+
+def wait_until_holding_stops(proc: subprocess.Popen, timeout: float = 10.0) -> bool:
+    """Wait until a starting service's entry module holds stops (it then catches SIGTERM) while the imports
+    that follow still run (a few hundred ms); whether they were already done (Zenoh's library loaded).
+
+    For a test that stops a service during its imports: a fixed sleep is outlasted by a slow start, and
+    a signal before hold() interrupts the interpreter as it would any program.
+    """
+    deadline = time.monotonic() + timeout
+    while not _catches(proc.pid, signal.SIGTERM) and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.002)
+    return _maps(proc.pid, "zenoh.abi3.so")
+
+
+def _catches(pid: int, sig: int) -> bool:
+    """Whether a process has a handler for sig (its SigCgt mask in /proc)."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            mask = next(int(line.split()[1], 16) for line in f if line.startswith("SigCgt:"))
+    except (OSError, StopIteration):
+        return False
+    return bool(mask >> (sig - 1) & 1)
+
+
+def _maps(pid: int, name: str) -> bool:
+    """Whether a process has a file of that name mapped (a loaded native library)."""
+    try:
+        with open(f"/proc/{pid}/maps") as f:
+            return any(line.rstrip().endswith(name) for line in f)
+    except OSError:
+        return False
 
 
 def stop_service(proc: subprocess.Popen, timeout: float = 10.0) -> tuple[int, str, str]:

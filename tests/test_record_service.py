@@ -15,7 +15,7 @@ import pytest
 import zenoh
 from mcap_ros2._dynamic import generate_dynamic
 
-from conftest import free_port, peer_config, start_service, stop_service, wait_until
+from conftest import free_port, peer_config, start_service, stop_service, wait_until, wait_until_holding_stops
 from imubus_contract import codec, keys, messages, recording, ros2
 from imubus_contract.messages import RESTART, Kind
 
@@ -363,8 +363,9 @@ def test_bad_command_lines_get_one_line_and_exit_code_2(tmp_path, argv, needle, 
 def test_a_recorder_stopped_while_it_imports_exits_cleanly_with_a_complete_file(rendezvous, tmp_path):
     out = tmp_path / "early.mcap"
     proc = start_service("imubus_record", [str(out), *rendezvous.service_args(DEV), "--zenoh-listen", "none"])
-    time.sleep(0.05)  # well inside the imports
+    imported = wait_until_holding_stops(proc)
     code, _, err = stop_service(proc)
+    assert not imported, "stops were held only once the imports were done"
     assert code == 0 and "Traceback" not in err, err[-3000:]
     _, (reading,) = _read(out)
     assert reading.complete

@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from conftest import free_port, stop_service
+from conftest import free_port, stop_service, wait_until_holding_stops
 from imubus import up
 from imubus.cli import build_parser
 from imubus_fuse.cli import DEFAULT_ALGORITHM
@@ -78,12 +78,13 @@ def test_the_default_algorithm_is_the_recommended_one():
     assert build_parser().parse_args(["up"]).algorithm == DEFAULT_ALGORITHM  # the progress line follows it too
 
 
-# From 0.15 s on: before that the interpreter itself is still starting, and no program can catch a
-# signal before its first line runs (the default action, exit by SIGTERM, is then the clean one).
-@pytest.mark.parametrize("delay_s", [0.15, 0.4, 0.8, 1.5, 2.5])
+# From its entry module's first line on: before that the interpreter itself is still starting, and no
+# program can catch a signal then (the default action, exit by SIGTERM, is then the clean one).
+@pytest.mark.parametrize("delay_s", [0.0, 0.25, 0.65, 1.35, 2.35])
 def test_sigterm_at_any_moment_of_the_start_up_is_a_clean_stop(delay_s):
     proc = subprocess.Popen([*UP, "--zenoh-port", str(free_port()), "--viz", "none", "--duration", "60",
                              "--print-period", "0"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    wait_until_holding_stops(proc)
     time.sleep(delay_s)  # the moment of the stop; every moment must give the same clean result
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=40)
@@ -92,35 +93,11 @@ def test_sigterm_at_any_moment_of_the_start_up_is_a_clean_stop(delay_s):
     assert "stopped cleanly" in out, out
 
 
-def _catches(pid: int, sig: int) -> bool:
-    """Whether a process has a handler for sig (its SigCgt mask in /proc)."""
-    try:
-        with open(f"/proc/{pid}/status") as f:
-            mask = next(int(line.split()[1], 16) for line in f if line.startswith("SigCgt:"))
-    except (OSError, StopIteration):
-        return False
-    return bool(mask >> (sig - 1) & 1)
-
-
-def _maps(pid: int, name: str) -> bool:
-    """Whether a process has a file of that name mapped (a loaded native library)."""
-    try:
-        with open(f"/proc/{pid}/maps") as f:
-            return any(line.rstrip().endswith(name) for line in f)
-    except OSError:
-        return False
-
-
 @pytest.mark.parametrize("module", ["imubus_fuse", "imubus_calibrate", "imubus_acquire", "imubus_viz"])
 def test_a_service_stopped_while_it_imports_exits_cleanly(module, rendezvous):
     proc = subprocess.Popen([sys.executable, "-m", module, *rendezvous.service_args(), "--zenoh-listen", "none"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    # Signalled once its entry module holds stops (it then catches SIGTERM), while the imports that
-    # follow still run (a few hundred ms): not after a fixed sleep, which a slow start outlasts.
-    deadline = time.monotonic() + 10
-    while not _catches(proc.pid, signal.SIGTERM) and proc.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.002)
-    imported = _maps(proc.pid, "zenoh.abi3.so")  # Zenoh's native library, loaded by the imports after hold()
+    imported = wait_until_holding_stops(proc)
     code, _, err = stop_service(proc)
     assert not imported, "stops were held only once the imports were done"
     assert code == 0 and "Traceback" not in err, err[-3000:]
