@@ -107,7 +107,10 @@ def _front(buf, lo, hi):
     """Rows [lo, hi) of buf, moved to its front if it is full; their new (lo, hi)."""
     if hi < buf.shape[0]:
         return lo, hi
-    buf[:hi - lo] = buf[lo:hi]
+    # Row by row, front first (each row moves towards the front): a slice assignment compiles for seconds.
+    for r in range(hi - lo):
+        for c in range(buf.shape[1]):
+            buf[r, c] = buf[lo + r, c]
     return 0, hi - lo
 
 
