@@ -11,6 +11,7 @@ $(STAMP): constraints.txt $(addsuffix /pyproject.toml,$(PACKAGES))
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check -c constraints.txt \
 		$(addprefix -e ,$(PACKAGES)) pytest pytest-timeout hypothesis mcap mcap-ros2-support websockets
+	$(BIN)/imubus precompile  # about a minute once, so that no service compiles at its first start
 	touch $@
 
 demo: $(STAMP)

@@ -7,7 +7,7 @@ from imubus_contract.service import ArgumentParser
 
 from imubus_record import service as record
 
-from . import evaluate, info, introspect, up
+from . import evaluate, info, introspect, precompile, up
 
 
 def build_parser() -> ArgumentParser:
@@ -23,6 +23,7 @@ def build_parser() -> ArgumentParser:
     info.add_parser(commands)
     evaluate.add_parser(commands)
     introspect.add_parsers(commands)
+    precompile.add_parser(commands)
     # Listed here; its command line is secure_cli's own (see main).
     commands.add_parser("secure", help="write a secured deployment: CA, certificates, credentials, Zenoh configs "
                         "per role (imubus secure init --help)", add_help=False)

@@ -144,9 +144,10 @@ class Conversion:
         z_absent = 0 if self.has_z else messages.GYRO_Z_ABSENT
         flags = raw["flags"] | np.uint32(z_absent | extra_flags)
         si = np.empty((len(raw), 6))
-        convert_rows(raw["counts"], self._channel_index, self._vref, self._full_scale, self._zero, self._per_unit,
-                     self._invert, self._limit, self._stops, self._sensor_flag, self._to_si, self._si_offset,
-                     flags, si)
+        # Contiguous, as one sample's counts are: the kernel is then compiled (and loaded) for one layout only.
+        convert_rows(np.ascontiguousarray(raw["counts"]), self._channel_index, self._vref, self._full_scale,
+                     self._zero, self._per_unit, self._invert, self._limit, self._stops, self._sensor_flag,
+                     self._to_si, self._si_offset, flags, si)
         if bias_rad_s is not None:
             bias = np.asarray(bias_rad_s, dtype=float)
             si[:, 3:] -= bias if self.has_z else bias * (1.0, 1.0, 0.0)  # an absent axis stays 0
