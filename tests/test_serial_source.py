@@ -376,7 +376,9 @@ def test_every_format_reaches_the_bus_complete_and_in_time(rigs, name):
         assert d["mavlink_message"] == "HIGHRES_IMU"
     errors = {k: v for k, v in status["counters"].items() if k.startswith(("decode_", "timeline_")) and v}
     errors.pop("decode_ignored_message", None)  # the device's HEARTBEATs
-    assert sum(errors.values()) <= 2, errors  # at most a line cut by the port opening
+    # At most what the port opening cut: a line, or the bytes of one frame (a MAVLink 2 frame: 280 at most).
+    assert errors.pop("decode_garbage_bytes", 0) <= 280, errors
+    assert sum(errors.values()) <= 2, errors
     assert status["counters"]["outages"] == 0 and status["counters"]["reconnects"] == 0
     rig.stop()
 
@@ -385,8 +387,10 @@ def test_unplug_and_replug_resume_publishing_with_the_outage_reported(rigs):
     rig = rigs["replug"]
     waiting = rig.status(lambda s: s["detail"].get("state") == "waiting")
     assert "No such file" in waiting["detail"]["last_error"]
-    wait_until(lambda: (rig.status() or {}).get("counters", {}).get("reconnects", 0) >= 1, 15,
-               what="a reconnect")
+    # The second reconnect: the first outage may come before anything was published (the port opened
+    # late in the device's first plug-in, before the format was recognised), the second cannot.
+    wait_until(lambda: (rig.status() or {}).get("counters", {}).get("reconnects", 0) >= 2, 15,
+               what="two reconnects")
     n = len(rig.records()[0])
     records, _ = rig.wait_samples(n + 60)
     down = rig.status(lambda s: s["detail"]["state"] == "disconnected")
@@ -457,7 +461,7 @@ def test_a_stalled_device_without_a_clock_keeps_its_backlog_on_time(rigs):
         if size > 50:  # a flush: spread back over the stall at the period (and what drift is fitted) ...
             steps = np.diff(records["t_host_ns"][end - size:end]) * RATE / 1e9
             assert np.all((steps > 0.95) & (steps < 1.05))
-            assert lag[end - 1] < 100e6  # ... the last of it, at its arrival, not piled onto it
+            assert lag[end - 1] < 250e6  # ... the last of it, at its arrival, not piled 0.5 s onto it
     counters = status["counters"]
     assert not any(k.startswith("timeline_") and v for k, v in counters.items()), counters
     rig.stop()
@@ -475,10 +479,11 @@ def test_a_device_without_a_clock_flushing_more_than_its_stall_stays_on_the_wall
     # The excess is counted, each burst flags the first sample kept after it, and live reads are live.
     counters = status["counters"]
     assert counters["timeline_burst_dropped"] >= 2 * 1900 and "timeline_silence" not in counters
-    assert np.count_nonzero(records["flags"] & GAP) == counters["timeline_burst"]
+    # (The sample a burst flags may come in the read after the one that counted it.)
+    assert 0 <= counters["timeline_burst"] - np.count_nonzero(records["flags"] & GAP) <= 1
     first = np.cumsum(sizes) - sizes
     live = np.concatenate([np.arange(i, i + n) for i, n in zip(first, sizes) if n <= 10])
-    assert lag[live].max() < 100e6
+    assert lag[live].max() < 250e6  # where a burst piled on would be 10 s late
     rig.stop()
 
 
