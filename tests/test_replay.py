@@ -224,7 +224,8 @@ def test_a_consumer_with_a_small_queue_holds_the_replay_back_instead_of_dropping
         acquire.wait(120)
         code, _, err = stop_service(acquire)
         assert code == 0, err[-3000:]
-        wait_until(lambda: rec.count(keys.attitude(device, "vqf")) >= 20_000, 10, what="the last batches")
+        wait_until(lambda: rec.count(keys.attitude(device, "vqf")) >= 20_000, 10,
+                   what=f"the last batches; fuse's counters {status['fuse']['counters']}; the replay's log:\n{err[-2000:]}")
     finally:
         for p in procs:
             stop_service(p)
