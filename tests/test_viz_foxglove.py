@@ -66,6 +66,7 @@ def test_the_pipeline_is_served_to_a_foxglove_client(tmp_path):
                     got[subs[sub]["topic"]].append((time.monotonic(), log_ns, frame[13:], time.time_ns()))
     finally:
         rc, out, err = stop_service(proc, timeout=20)
+        print(err[-5000:])  # shown when the test fails: what the services said
     assert rc == 0, err[-3000:]
     # JSON samples at the display rate, not the sample rate: 20 Hz envelopes are at most 40 rows/s.
     cal = [json.loads(p) for _, _, p, _ in got["/calibrated"]]
