@@ -149,10 +149,18 @@ def test_mutations_lose_only_the_frames_they_touch(fmt, data):
     # original stream.
     by_pos = {p % (len(stream) + (k == "insert")): (k, v) for k, p, v in mutations}
     for pos, (kind, value) in sorted(by_pos.items(), reverse=True):
+        lo = hi = pos
+        if kind == "delete" and fmt in BINARY:
+            # Deleting any byte of a run of equal bytes gives the same stream: a frame's last CRC byte
+            # equal to the next frame's first sync byte is as good as that sync byte deleted.
+            while hi + 1 < len(stream) and stream[hi + 1] == stream[pos]:
+                hi += 1
+            while lo > 0 and stream[lo - 1] == stream[pos]:
+                lo -= 1
         for i, (s, e) in enumerate(spans):
             # Binary frames: a byte inserted just before a frame is noise between frames. Text
             # lines: it becomes part of the line; and a hit on a newline joins the next line too.
-            inside = (s < pos < e) if (kind == "insert" and fmt in BINARY) else (s <= pos < e)
+            inside = (s < pos < e) if (kind == "insert" and fmt in BINARY) else (s <= hi and lo < e)
             if inside:
                 touched.add(i)
                 if fmt not in BINARY and kind != "insert" and pos == e - 1:
@@ -238,3 +246,13 @@ def test_auto_recognises_each_format_after_leading_noise(fmt, data):
     assert auto.chosen == fmt, auto.reason
     assert got == decode(make_decoder(fmt), stream)[0]
     assert is_subsequence(frames[1:], got)
+
+
+def test_a_deleted_byte_equal_to_the_next_is_the_next_one_deleted():
+    # The example hypothesis found: frame 1's last CRC byte is 0xA5, as is frame 2's first sync byte.
+    # Deleting the CRC byte leaves frame 1 whole and breaks frame 2's sync: the same bytes either way.
+    frames = [Frame((0,), 0, 0), Frame((60, -2907, 3649), 376, 498), Frame((0, 0, 0, 0, 0), 0, 0)]
+    stream = bytearray(b"".join(make_encoder("frame").encode(f) for f in frames))
+    assert stream[33] == stream[34] == 0xA5
+    del stream[33]
+    assert decode(make_decoder("frame"), bytes(stream) + bytes(300))[0] == frames[:2]
