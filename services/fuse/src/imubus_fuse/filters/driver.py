@@ -15,7 +15,7 @@ and a cached wrapper that inlines loop() over them:
     def _loop(s, flat, fresh, p, inp, out, counts):
         driver.loop(_init, _step, _output, s, flat, fresh, p, inp, out, counts, HAS_BIAS_OR_0)
 
-update() and run_batch() both call that wrapper, so the live and the offline results are the same
+update() and run_samples() (run_batch()'s) both call that wrapper, so the live and the offline results are the same
 code. loop is inlined rather than given the functions as arguments at run time because numba
 caches a function that receives functions as values under a new key in every process (each start
 would compile again), while an inlined loop is compiled into the filter's own, cacheable wrapper.
@@ -294,7 +294,7 @@ class KernelFilter(Filter):
         self._keep(out[0])
 
     def update(self, gyro, acc, dt: float, acc_trusted: bool = True, gyro_trusted: bool = True) -> int:
-        # run_batch on one sample without building arrays: the cost of one live sample.
+        # run_samples on one sample without building arrays: the cost of one live sample.
         self._in_flat[:] = (gyro[0], gyro[1], gyro[2], acc[0], acc[1], acc[2], dt, acc_trusted, gyro_trusted)
         type(self)._loop(self._s, self._flat, self._fresh, self._p, self._in, self._out, self._counts)
         return self._keep()

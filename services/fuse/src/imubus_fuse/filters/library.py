@@ -49,7 +49,7 @@ class LibraryFilter(Filter):
         return self._bias
 
     def update(self, gyro, acc, dt: float, acc_trusted: bool = True, gyro_trusted: bool = True) -> int:
-        # run_batch on one sample without building arrays: the cost of one live sample.
+        # run_samples on one sample without building arrays: the cost of one live sample.
         self._in_flat[:] = (gyro[0], gyro[1], gyro[2], acc[0], acc[1], acc[2], dt, acc_trusted, gyro_trusted)
         action, dt_eff, flags = driver.decide_one(self._in, self._initialised, self.params.max_dt, self.has_bias,
                                                   self._counts)
