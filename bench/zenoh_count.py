@@ -8,11 +8,10 @@ imubus session set-up, so it joins the bus exactly like a service.
 """
 
 import argparse
-import signal
 import sys
 import threading
 
-from imubus_contract import session
+from imubus_contract import session, stopping
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -21,9 +20,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sub", required=True, help="key expression to subscribe to")
     session.add_arguments(p)
     args = p.parse_args(argv)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stopping.set_on_stop(threading.Event())
     counts = {"payloads": 0, "samples": 0}
 
     def on_sample(sample) -> None:

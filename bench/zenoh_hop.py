@@ -11,7 +11,6 @@ payload it receives, byte for byte. Both open their session with the imubus sess
 """
 
 import argparse
-import signal
 import sys
 import threading
 import time
@@ -19,7 +18,7 @@ import time
 import numpy as np
 import zenoh
 
-from imubus_contract import session
+from imubus_contract import session, stopping
 
 STAMP = np.dtype([("seq", "<u8"), ("t_host_ns", "<i8")])
 
@@ -90,9 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.role == "source" and not (args.rate > 0 and args.batch >= 1):
         parser.error("--rate must be > 0 and --batch >= 1")
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stopping.set_on_stop(threading.Event())
     zs = session.open_session(args)
     try:
         if args.role == "source":

@@ -10,7 +10,6 @@ import argparse
 import json
 import os
 import queue
-import signal
 import sys
 import threading
 import time
@@ -61,12 +60,7 @@ def _count(text: str) -> int:
 
 def _stop_event() -> threading.Event:
     """Set by SIGINT or SIGTERM (also one that arrived while the command was still importing)."""
-    stop = threading.Event()
-    for sig in stopping.SIGNALS:
-        signal.signal(sig, lambda *_: stop.set())
-    if stopping.requested():
-        stop.set()
-    return stop
+    return stopping.set_on_stop(threading.Event())
 
 
 def _open(args) -> zenoh.Session:

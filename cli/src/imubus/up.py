@@ -352,11 +352,7 @@ def _supervise(args, supervisor: Supervisor, stop: threading.Event) -> str | Non
 
 def run(args: argparse.Namespace) -> int:
     """Start the pipeline, report where to look, keep it running, stop it cleanly; 0 when all stopped cleanly."""
-    stop = threading.Event()
-    for sig in stopping.SIGNALS:
-        signal.signal(sig, lambda *_: stop.set())
-    if stopping.requested():
-        stop.set()
+    stop = stopping.set_on_stop(threading.Event())
     try:
         bus = bus_for(args)
         procs = plan(args, bus.service_argv())

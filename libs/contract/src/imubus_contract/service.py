@@ -7,7 +7,6 @@ import json
 import logging
 import math
 import os
-import signal
 import sys
 import threading
 import time
@@ -146,10 +145,7 @@ class Service:
 
     # -- lifetime -------------------------------------------------------------------------------
     def __enter__(self) -> "Service":
-        for sig in stopping.SIGNALS:
-            signal.signal(sig, lambda *_: self.stop_event.set())
-        if stopping.requested():
-            self.stop_event.set()  # asked to stop while still starting: stop cleanly at once
+        stopping.set_on_stop(self.stop_event)  # set at once if asked to stop while still starting
         try:
             self.session = session.open_session(self.args)
         except (zenoh.ZError, ValueError) as e:

@@ -15,7 +15,6 @@ import logging
 import math
 import os
 import random
-import signal
 import sys
 import termios
 import threading
@@ -26,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from imubus_contract import csvio
+from imubus_contract import csvio, stopping
 from imubus_contract.service import ArgumentParser, HelpFormatter
 
 from .board import BoardParams, readings
@@ -532,9 +531,7 @@ def main(argv: list[str] | None = None) -> int:
                            args.disconnect_every, args.disconnect_for, args.restart_on_replug,
                            args.clock_start_us, args.stall_every, args.stall_for, args.stall_extra,
                            not args.no_clock)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stopping.set_on_stop(threading.Event())
     announced = []
 
     def on_plug(path: str) -> None:
