@@ -133,14 +133,16 @@ def _write_sim_recording(path, device, seconds, rate_hz, batch=1, truth=True):
 
 
 def _rate_error(arrivals, samples_per_payload, expected_hz):
-    """Relative error of the mean rate: the slope of a least-squares line through the arrival times.
+    """Relative error of the rate: the median of the rates over every span of a fifth of the run.
 
-    Not the first and last arrivals alone: the test's own subscriber takes its first payloads some
-    tens of ms late (its start-up, not the replay's pacing), which would weigh on a short run.
+    Not a line through all the arrivals: on a loaded machine the test's own subscriber now and then
+    gets its payloads some tens of ms late and in a burst (at its start-up, or when it waits for the
+    CPU), which weighs on a short run; a replay whose pacing drifts is off in every span.
     """
     t = np.asarray(arrivals)
-    slope = np.polyfit(np.arange(len(t)) * samples_per_payload, t, 1)[0]
-    return 1 / slope / expected_hz - 1
+    span = max(1, len(t) // 5)
+    rates = span * samples_per_payload / (t[span:] - t[:-span])
+    return float(np.median(rates)) / expected_hz - 1
 
 
 @pytest.mark.parametrize("speed, seconds", [(1, 6), (10, 30)])

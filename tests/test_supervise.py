@@ -213,4 +213,4 @@ def test_a_foreign_fusion_command_runs_under_the_same_supervision():
         code, out, err = p.stop()
     assert code == 0, err[-3000:]
     assert names == {key}, names  # in place of the built-in fuse
-    assert "imubus up: madgwick t=" in out  # the progress line follows the foreign stream
+    assert "imubus up: madgwick t=" in out, out[-2000:]  # the progress line follows the foreign stream

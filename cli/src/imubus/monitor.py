@@ -3,7 +3,8 @@
 The progress line must cost almost nothing at kHz rates, so the data streams are followed only
 for a moment before each line (watch()), into Zenoh's own ring buffers with no Python per sample;
 line() decodes the last payloads, matching an attitude with the truth of the same seq, and stops
-following. Liveliness tells at once when a service is gone; only status reports signed with up's
+following once it has shown one (a new subscription may take a while to reach the publisher on a
+loaded machine: until then the monitor keeps it). Liveliness tells at once when a service is gone; only status reports signed with up's
 per-run key are trusted.
 """
 
@@ -60,7 +61,7 @@ class Monitor:
             return service in self.alive
 
     def watch(self) -> None:
-        """Start following the attitude and truth (the next sample() or line() stops it)."""
+        """Start following the attitude and truth (until a line() shows an attitude)."""
         if self._data is None:
             ring = zenoh.handlers.RingChannel
             self._data = (self.session.declare_subscriber(keys.attitude(self.device, self.algorithm or keys.ANY),
@@ -73,7 +74,6 @@ class Monitor:
             return self.algorithm or "attitude", None, None
         attitude_sub, truth_sub = self._data
         attitudes, truths = self._drain(attitude_sub), self._drain(truth_sub)
-        self._unwatch()
         truths = {int(r["seq"]): r for _, batch in truths for r in batch}
         if self.algorithm is None and attitudes:
             self.algorithm = attitudes[0][0]  # a foreign fusion service: follow the first one seen
@@ -85,7 +85,7 @@ class Monitor:
         seq = max(common) if common else max(records)
         return self.algorithm, records[seq], truths.get(seq)
 
-    def _unwatch(self) -> None:
+    def unwatch(self) -> None:
         if self._data is not None:
             for sub in self._data:
                 sub.undeclare()
@@ -104,9 +104,12 @@ class Monitor:
                 out.append((str(sample.key_expr).rsplit("/", 1)[-1], batch))
         return out
 
-    def line(self, gone: list[str] = ()) -> str:
-        """One human line: fused roll/pitch against the truth of the same sample, the raw rate, what is gone."""
+    def line(self, gone: list[str] = (), keep_watching: bool = False) -> str:
+        """One human line: fused roll/pitch against the truth of the same sample, the raw rate, what is gone;
+        following the data stops once it shows an attitude, unless keep_watching (the lines come faster)."""
         algorithm, att, truth = self.sample()
+        if att is not None and not keep_watching:
+            self.unwatch()
         with self._lock:
             acq = self.status.get("acquire", {})
         if att is None:
@@ -128,6 +131,6 @@ class Monitor:
         return text
 
     def close(self) -> None:
-        self._unwatch()
+        self.unwatch()
         for s in self._subs:
             s.undeclare()

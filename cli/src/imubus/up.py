@@ -343,7 +343,8 @@ def _supervise(args, supervisor: Supervisor, stop: threading.Event) -> str | Non
             monitor.watch()  # follow the data only for the moment before a line
         if args.print_period > 0 and now >= next_print:
             next_print = now + args.print_period
-            print(f"imubus up: {monitor.line(supervisor.gone() if announced else [])}", flush=True)
+            line = monitor.line(supervisor.gone() if announced else [], keep_watching=args.print_period <= WATCH_S)
+            print(f"imubus up: {line}", flush=True)
         if args.duration is not None and now - started >= args.duration:
             return None
         stop.wait(0.1)
