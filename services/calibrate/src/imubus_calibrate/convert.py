@@ -9,7 +9,7 @@ from imubus_contract import messages
 from imubus_contract.units import DEG, STANDARD_GRAVITY
 
 from .calibration import Calibration
-from .kernel import convert_rows
+from .kernel import calibrate_rows
 from .profiles import AXES, Profile
 
 
@@ -67,6 +67,7 @@ class Conversion:
         for i, (axis, a) in enumerate(zip(self._axis, p.gyro_axes)):
             self._to_si[3 + i, 3 + axis] = (1.0 if a[0] == "+" else -1.0) * DEG
         self.has_z = 2 in self._axis
+        self._gyro_axes = np.array([1.0, 1.0, 1.0 if self.has_z else 0.0])  # a bias on an absent axis is not applied
 
     @property
     def calibration_id(self) -> int:
@@ -138,22 +139,23 @@ class Conversion:
         (no z channel), saturation flags and extra_flags are added; bias_rad_s (3,) is subtracted
         from the gyro. calibration_id defaults to self.calibration_id.
         """
-        out = np.empty(len(raw), dtype=messages.CALIBRATED)
-        for name in ("seq", "t_sensor_ns", "t_host_ns"):
-            out[name] = raw[name]
+        return self.calibrate(raw, bias_rad_s, extra_flags, calibration_id)[0]
+
+    def calibrate(self, raw: np.ndarray, bias_rad_s=None, extra_flags: int = 0,
+                  calibration_id: int | None = None) -> tuple[np.ndarray, int]:
+        """calibrate_batch(), and how many of its samples are not finite."""
+        # One layout (contiguous, writable, the RAW dtype), as decoded payloads are: the kernel is
+        # then compiled (and loaded) for that one only.
+        raw = np.require(raw, dtype=messages.RAW, requirements=["C", "W"])
+        bias = np.zeros(3) if bias_rad_s is None else np.asarray(bias_rad_s, dtype=float) * self._gyro_axes
         z_absent = 0 if self.has_z else messages.GYRO_Z_ABSENT
-        flags = raw["flags"] | np.uint32(z_absent | extra_flags)
-        si = np.empty((len(raw), 6))
-        # Contiguous, as one sample's counts are: the kernel is then compiled (and loaded) for one layout only.
-        convert_rows(np.ascontiguousarray(raw["counts"]), self._channel_index, self._vref, self._full_scale,
-                     self._zero, self._per_unit, self._invert, self._limit, self._stops, self._sensor_flag,
-                     self._to_si, self._si_offset, flags, si)
-        if bias_rad_s is not None:
-            bias = np.asarray(bias_rad_s, dtype=float)
-            si[:, 3:] -= bias if self.has_z else bias * (1.0, 1.0, 0.0)  # an absent axis stays 0
-        out["acc"], out["gyro"], out["flags"] = si[:, :3], si[:, 3:], flags
-        out["calibration_id"] = self.calibration_id if calibration_id is None else calibration_id
-        return out
+        out = np.empty(len(raw), dtype=messages.CALIBRATED)
+        non_finite = calibrate_rows(
+            raw, self._channel_index, self._vref, self._full_scale, self._zero, self._per_unit, self._invert,
+            self._limit, self._stops, self._sensor_flag, self._to_si, self._si_offset,
+            np.uint32(z_absent | extra_flags), bias,
+            np.uint32(self.calibration_id if calibration_id is None else calibration_id), out)
+        return out, non_finite
 
 
 def finite_rows(calibrated: np.ndarray) -> np.ndarray:

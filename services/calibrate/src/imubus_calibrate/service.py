@@ -89,12 +89,10 @@ class LiveCalibration:
             if self.zero_rate_state == "measuring":
                 self._measure(raw)
             extra = 0 if self._zero_measured() else messages.ZERO_RATE_UNCALIBRATED
-            out = self.conversion.calibrate_batch(raw, extra_flags=extra)
-            ok = finite_rows(out)
-            if not ok.all():
-                self.svc.drop("non_finite", f"{int((~ok).sum())} sample(s) with non-finite values",
-                              int((~ok).sum()))
-                out = out[ok]
+            out, non_finite = self.conversion.calibrate(raw, extra_flags=extra)
+            if non_finite:
+                self.svc.drop("non_finite", f"{non_finite} sample(s) with non-finite values", non_finite)
+                out = out[finite_rows(out)]
             if self.tracker is not None and len(out):
                 if self.zero_rate_state == "measuring":
                     out["gyro"] -= self.tracker.bias  # held while the zero rate is measured
