@@ -4,8 +4,8 @@ The progress line must cost almost nothing at kHz rates, so the data streams are
 for a moment before each line (watch()), into Zenoh's own ring buffers with no Python per sample;
 line() decodes the last payloads, matching an attitude with the truth of the same seq, and stops
 following once it has shown one (a new subscription may take a while to reach the publisher on a
-loaded machine: until then the monitor keeps it). Liveliness tells at once when a service is gone; only status reports signed with up's
-per-run key are trusted.
+loaded machine: until then the monitor keeps it). Liveliness tells at once when a service is gone;
+only status reports signed with up's per-run key are trusted.
 """
 
 import json
