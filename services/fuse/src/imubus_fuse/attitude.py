@@ -55,26 +55,27 @@ class Runner:
         sample's accelerometer, dropping what the old zero's error had integrated.
         """
         n = len(t)
-        starts = set()
-        if in_flags is not None:
-            starts |= set(_flagged(np.asarray(in_flags, dtype=np.uint32), RESTART).tolist())
-            self.stream_restarts += len(starts - {0} if self._t_last is None else starts)
-        if calibration_id is not None and n:
+        flags = np.zeros(n, dtype=np.uint32) if in_flags is None else np.asarray(in_flags, dtype=np.uint32)
+        if calibration_id is None:
+            ids, before = np.zeros(n, dtype=np.int64), 0
+        else:
             ids = np.asarray(calibration_id, dtype=np.int64)
-            changes = set(_changes(ids, ids[0] if self._calibration is None else self._calibration).tolist())
-            self._calibration = int(ids[-1])
-            self.restarts += len(changes)
-            starts |= changes
-        if not starts:
-            return self._segment(t, gyro, acc, in_flags)
-        in_flags = np.zeros(n, dtype=np.uint32) if in_flags is None else in_flags
-        bounds = sorted(starts | {0, n})
+            before = self._calibration if self._calibration is not None else int(ids[0]) if n else 0
+            if n:
+                self._calibration = int(ids[-1])
+        starts, flagged, changes = _starts(flags, ids, before, self._t_last is None)
+        self.stream_restarts += flagged
+        self.restarts += changes
+        if not len(starts):
+            return self._segment(t, gyro, acc, flags)
+        at = starts.tolist()
+        bounds = sorted({0, n, *at})
         parts = []
         for a, b in zip(bounds[:-1], bounds[1:]):
-            if a in starts:
+            if a in at:
                 self.filter.reset()
                 self._t_last = None
-            parts.append(self._segment(t[a:b], gyro[a:b], acc[a:b], in_flags[a:b]))
+            parts.append(self._segment(t[a:b], gyro[a:b], acc[a:b], flags[a:b]))
         return Result(*(np.concatenate([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(Result)))
 
     def _segment(self, t, gyro, acc, in_flags) -> Result:
@@ -100,22 +101,24 @@ class Runner:
 
 
 @kernel
-def _flagged(flags, flag):
-    """Indices of the samples with the flag set."""
-    return np.nonzero(flags & flag)[0]
-
-
-@kernel
-def _changes(values, before):
-    """Indices where a value differs from the one before it (before: the value before the first)."""
-    out = np.empty(len(values), dtype=np.int64)
-    k = 0
-    for i in range(len(values)):
-        if values[i] != before:
+def _starts(flags, ids, before, first):
+    """Where the filter starts afresh: samples flagged RESTART, and those whose calibration id differs from
+    the one before (before: the id before the first sample); (their indices, the RESTART flags that are
+    stream restarts: all but one on the first sample of a run (first), the calibration changes)."""
+    out = np.empty(len(flags), dtype=np.int64)
+    k = flagged = changes = 0
+    for i in range(len(flags)):
+        restart = (flags[i] & RESTART) != 0
+        change = ids[i] != before
+        before = ids[i]
+        if restart and not (first and i == 0):
+            flagged += 1
+        if change:
+            changes += 1
+        if restart or change:
             out[k] = i
             k += 1
-        before = values[i]
-    return out[:k]
+    return out[:k], flagged, changes
 
 
 @kernel
