@@ -20,32 +20,38 @@ class CodecError(ValueError):
     """A payload that is not a valid imubus message of the expected kind."""
 
 
-def encode(kind: Kind, records: np.ndarray) -> bytes:
-    """Encode a batch of records (a 1-D array of the kind's dtype) into one payload (at most MAX_RECORDS)."""
-    kind = Kind(kind)
-    dtype = DTYPES[kind]
-    records = np.asarray(records)
-    if records.dtype != dtype or records.ndim != 1:
-        raise TypeError(f"expected a 1-D array of the {kind.name} dtype, got {records.dtype} ndim={records.ndim}")
-    if len(records) > max_records(kind):
-        raise ValueError(f"{len(records)} {kind.name} records do not fit one payload (at most "
-                         f"{max_records(kind)}): split the batch with encode_split")
-    return _HEAD.pack(MAGIC, VERSION, kind, dtype.itemsize, len(records)) + records.tobytes()
+# Kind number -> (kind, dtype, most records per payload: MAX_RECORDS, or fewer if MAX_PAYLOAD_BYTES
+# binds), looked up once per payload: at a sample per message, working them out again for each one
+# costs more than packing the record.
+_LAYOUT = {int(k): (k, DTYPES[k], min(MAX_RECORDS, (MAX_PAYLOAD_BYTES - HEADER_SIZE) // DTYPES[k].itemsize))
+           for k in Kind}
 
 
 def max_records(kind: Kind) -> int:
     """The most records of a kind one payload may carry (MAX_RECORDS, or fewer if MAX_PAYLOAD_BYTES binds)."""
-    return min(MAX_RECORDS, (MAX_PAYLOAD_BYTES - HEADER_SIZE) // DTYPES[Kind(kind)].itemsize)
+    return _LAYOUT[Kind(kind)][2]
+
+
+def encode(kind: Kind, records: np.ndarray) -> bytes:
+    """Encode a batch of records (a 1-D array of the kind's dtype) into one payload (at most MAX_RECORDS)."""
+    if kind not in _LAYOUT:
+        raise ValueError(f"{kind!r} is not a message kind ({', '.join(k.name for k in Kind)})")
+    kind, dtype, most = _LAYOUT[kind]
+    records = np.asarray(records)
+    if records.ndim != 1 or (records.dtype is not dtype and records.dtype != dtype):
+        raise TypeError(f"expected a 1-D array of the {kind.name} dtype, got {records.dtype} ndim={records.ndim}")
+    if len(records) > most:
+        raise ValueError(f"{len(records)} {kind.name} records do not fit one payload (at most "
+                         f"{most}): split the batch with encode_split")
+    return _HEAD.pack(MAGIC, VERSION, kind, dtype.itemsize, len(records)) + records.tobytes()
 
 
 def encode_split(kind: Kind, records: np.ndarray) -> list[bytes]:
     """Encode a batch of any size as as few payloads as the limits allow."""
     step = max_records(kind)
-    return [encode(kind, records[i:i + step]) for i in range(0, max(len(records), 1), step)]
-
-
-# Kind number -> (kind, dtype, most records per payload), looked up once per decoded payload.
-_LAYOUT = {int(k): (k, DTYPES[k], max_records(k)) for k in Kind}
+    if len(records) <= step:
+        return [encode(kind, records)]
+    return [encode(kind, records[i:i + step]) for i in range(0, len(records), step)]
 
 
 def _check(buf: memoryview, expected: Kind | None) -> tuple[Kind, np.dtype, int]:
