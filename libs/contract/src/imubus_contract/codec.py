@@ -83,8 +83,8 @@ def decode(payload: bytes | bytearray | memoryview, expected: Kind | None = None
     """Decode a payload into (kind, records); raise CodecError for anything malformed."""
     buf = memoryview(payload).cast("B")
     kind, dtype, count = _check(buf, expected)
-    # A copy, so the records outlive the Zenoh buffer and are writable; a bytearray, because copying the
-    # bytes costs a fraction of copying records field by field, as ndarray.copy() does for a record dtype.
+    # A copy of the bytes (not of the records: see messages.copy), so the records outlive the Zenoh buffer
+    # and are writable.
     return kind, np.frombuffer(bytearray(buf[HEADER_SIZE:]), dtype=dtype)
 
 

@@ -83,3 +83,9 @@ DTYPES = {Kind.RAW: RAW, Kind.CALIBRATED: CALIBRATED, Kind.ATTITUDE: ATTITUDE, K
 def empty(kind: Kind, n: int) -> np.ndarray:
     """A zeroed batch of n records of the given kind."""
     return np.zeros(n, dtype=DTYPES[Kind(kind)])
+
+
+def copy(records: np.ndarray) -> np.ndarray:
+    """A writable copy of a 1-D record array, made by copying its bytes: ndarray.copy() of a record dtype
+    goes field by field, which costs several µs for one record."""
+    return np.frombuffer(bytearray(np.ascontiguousarray(records)), dtype=records.dtype)

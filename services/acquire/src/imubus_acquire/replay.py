@@ -15,7 +15,7 @@ import threading
 import time
 
 import zenoh
-from imubus_contract import codec, keys
+from imubus_contract import codec, keys, messages
 from imubus_contract.codec import HEADER_SIZE, MAGIC
 from imubus_contract.messages import RESTART, Kind
 from imubus_contract.service import Service
@@ -292,7 +292,7 @@ def _run(svc: Service, rin: ReplayInput, args, pubs: dict, consumers: Consumers,
             if stop.is_set() or time.monotonic() >= deadline:
                 stop.set()
                 break
-            records = records.copy()
+            records = messages.copy(records)
             records["t_host_ns"] = times[payload.kind].stamp(clock.restamp(records["t_host_ns"], time.time_ns()))
             if payload.kind in first:
                 records["flags"][0] |= RESTART  # each lap begins a stream: downstream starts afresh, not a loss

@@ -32,7 +32,7 @@ class Simulator:
         if len(self._ahead[0]) < n:
             more = self._compute(max(n - len(self._ahead[0]), round(self.rate_hz * AHEAD_S)))
             self._ahead = tuple(np.concatenate([old, new]) for old, new in zip(self._ahead, more))
-        raw, truth = (part[:n].copy() for part in self._ahead)
+        raw, truth = (messages.copy(part[:n]) for part in self._ahead)
         self._ahead = tuple(part[n:] for part in self._ahead)
         raw["t_host_ns"] = truth["t_host_ns"] = t_host_ns
         return raw, truth
