@@ -5,7 +5,7 @@ from imubus_contract import messages
 from imubus_contract.csvio import CsvError, check_time, read_columns, write_columns
 
 from .calibration import Calibration
-from .convert import Conversion, finite_rows
+from .convert import Conversion
 from .profiles import Profile
 from .stillness import StillLimits, window_end
 from .zero_rate import measure
@@ -78,8 +78,8 @@ def calibrate_counts(t: np.ndarray, counts: np.ndarray, profile: Profile, still:
     raw["seq"] = np.arange(len(t))
     raw["t_sensor_ns"] = np.round(t * 1e9).astype(np.int64)
     raw["counts"] = counts
-    cal = conversion.calibrate_batch(raw)
-    if not finite_rows(cal).all():
+    cal, non_finite = conversion.calibrate(raw)
+    if non_finite:
         raise OfflineError(f"profile {profile.name} gives non-finite values")
     saturated = int(np.count_nonzero(cal["flags"] & (messages.ACC_SATURATED | messages.GYRO_SATURATED)))
     used = conversion.profile

@@ -60,7 +60,8 @@ class Runner:
             ids, before = np.zeros(n, dtype=np.int64), 0
         else:
             ids = np.asarray(calibration_id, dtype=np.int64)
-            before = self._calibration if self._calibration is not None else int(ids[0]) if n else 0
+            first = int(ids[0]) if n else 0
+            before = first if self._calibration is None else self._calibration  # a run's first id is no change
             if n:
                 self._calibration = int(ids[-1])
         starts, flagged, changes = _starts(flags, ids, before, self._t_last is None)
@@ -83,7 +84,6 @@ class Runner:
         speed), given dt since the previous sample and which readings to trust."""
         t = np.asarray(t)
         n = len(t)
-        in_flags = np.zeros(n, dtype=np.uint32) if in_flags is None else np.asarray(in_flags, dtype=np.uint32)
         if self._t_last is None and n and in_flags[0] & GYRO_Z_ABSENT:
             self._without_z_gyro()
         inp = np.empty(n, dtype=SAMPLE)
