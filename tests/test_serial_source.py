@@ -457,11 +457,21 @@ def test_a_stalled_device_without_a_clock_keeps_its_backlog_on_time(rigs):
     assert np.all(lag >= 0) and np.all(np.diff(records["t_host_ns"]) > 0)
     assert np.all(np.diff(records["t_sensor_ns"]) > 0)
     assert not np.any(records["flags"] & GAP), "nothing was lost"
+    flushes = 0
     for end, size in zip(np.cumsum(sizes), sizes):
         if size > 50:  # a flush: spread back over the stall at the period (and what drift is fitted) ...
             steps = np.diff(records["t_host_ns"][end - size:end]) * RATE / 1e9
             assert np.all((steps > 0.95) & (steps < 1.05))
-            assert lag[end - 1] < 250e6  # ... the last of it, at its arrival, not piled 0.5 s onto it
+            # ... the last of it at its arrival, not piled 0.5 s back: as late here as the samples just after
+            # it, which met the same delays on the way (the bus, and this process when the rigs load it).
+            after = lag[end:end + 20]
+            if len(after):
+                flushes += 1
+                assert lag[end - 1] - after.min() < 250e6, \
+                    f"lag (ms) of the flush's last sample {lag[end - 1] / 1e6:.0f}, after it {after // 1e6}"
+    assert flushes
+    live = np.repeat(sizes <= 10, sizes)
+    assert np.median(lag[live]) < 50e6
     counters = status["counters"]
     assert not any(k.startswith("timeline_") and v for k, v in counters.items()), counters
     rig.stop()
@@ -470,7 +480,9 @@ def test_a_stalled_device_without_a_clock_keeps_its_backlog_on_time(rigs):
 def test_a_device_without_a_clock_flushing_more_than_its_stall_stays_on_the_wall_clock(rigs):
     """2000 samples more than the stall held, at once: the excess goes, counted, and time stays live."""
     rig = rigs["burst"]
-    status, records, arrivals, sizes = _after_stalls(rig, 2, "timeline_burst")
+    # (A stall's flush drains over many reads, and the reads a slow drain lets keep a sample split its
+    # excess into several counted bursts: so two stalls' worth is waited for by the samples dropped.)
+    status, records, arrivals, sizes = _after_stalls(rig, 2 * 1900, "timeline_burst_dropped")
     t_sensor, t_host = records["t_sensor_ns"], records["t_host_ns"]
     lag = arrivals - t_host
     assert np.all(lag >= 0) and np.all(np.diff(t_host) > 0) and np.all(np.diff(t_sensor) > 0)
@@ -478,7 +490,7 @@ def test_a_device_without_a_clock_flushing_more_than_its_stall_stays_on_the_wall
     assert abs((t_sensor[-1] - t_sensor[0]) - (t_host[-1] - t_host[0])) < 0.2e9
     # The excess is counted, each burst flags the first sample kept after it, and live reads are live.
     counters = status["counters"]
-    assert counters["timeline_burst_dropped"] >= 2 * 1900 and "timeline_silence" not in counters
+    assert "timeline_silence" not in counters
     # (The sample a burst flags may come in the read after the one that counted it.)
     assert 0 <= counters["timeline_burst"] - np.count_nonzero(records["flags"] & GAP) <= 1
     first = np.cumsum(sizes) - sizes

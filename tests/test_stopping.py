@@ -21,6 +21,7 @@ print("stopped", flush=True)
 
 
 def _start(script: str) -> subprocess.Popen:
+    """Start script and read its "ready" (nothing else may follow unasked: readline buffers ahead)."""
     proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
     assert proc.stdout.readline() == "ready\n"
     return proc
@@ -48,9 +49,7 @@ import os, signal, threading
 from imubus_contract import stopping
 stopping.hold()
 os.kill(os.getpid(), signal.SIGTERM)
-print("ready", flush=True)
 print(stopping.set_on_stop(threading.Event()).is_set(), flush=True)
 """
-    proc = _start(script)
-    out, _ = proc.communicate(timeout=10)
-    assert (proc.returncode, out) == (0, "True\n")
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=10)
+    assert (proc.returncode, proc.stdout) == (0, "True\n"), proc.stderr
