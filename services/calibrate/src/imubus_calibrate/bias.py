@@ -69,6 +69,7 @@ class BiasTracker:
         self._names = [a for a, on in zip("xyz", self.axes) if on]
         self._params = kernel.params(self.axes, params, limits)
         self._state = np.zeros(1, dtype=kernel.STATE)
+        self._state_code = self._state["state"]  # a view: the service reads it after every batch
         self._win = np.empty((256, 4 + len(self._names)))  # the rest window's rows: t s, acc g, gyro deg/s
         self._pending = np.empty((256, 4))  # increments waiting for confirm_s more rest: t s, rad/s
         self.reset(bias_rad_s)
@@ -95,7 +96,7 @@ class BiasTracker:
     @property
     def state(self) -> str:
         """One of STATES."""
-        return STATES[int(self._state[0]["state"])]
+        return STATES[self._state_code[0]]
 
     @property
     def rest_time_s(self) -> float:
@@ -135,8 +136,8 @@ class BiasTracker:
         acc = np.ascontiguousarray(acc, dtype=np.float64).reshape(-1, 3)
         if not len(t) == len(gyro) == len(acc):
             raise ValueError(f"bias tracking: {len(t)} times, {len(gyro)} gyro and {len(acc)} acc samples")
-        used = np.empty((len(t), 3))
-        i, why = kernel.track(self._state, self._params, self._win, self._pending, t, gyro, acc, used, 0)
+        corrected = np.empty((len(t), 3))
+        i, why = kernel.track(self._state, self._params, self._win, self._pending, t, gyro, acc, corrected, 0)
         while why != kernel.DONE:
             s = self._state[0]
             if why == kernel.ASSESS:
@@ -147,5 +148,5 @@ class BiasTracker:
                 self._win = np.concatenate([self._win, np.empty_like(self._win)])
             else:
                 self._pending = np.concatenate([self._pending, np.empty_like(self._pending)])
-            i, why = kernel.track(self._state, self._params, self._win, self._pending, t, gyro, acc, used, i)
-        return gyro - used
+            i, why = kernel.track(self._state, self._params, self._win, self._pending, t, gyro, acc, corrected, i)
+        return corrected

@@ -138,8 +138,9 @@ def _push(s, p, win, t, acc, gyro):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def track(state, params, win, pend, t, gyro, acc, used, start):
-    """Samples start.. of t (n,) s, gyro (n, 3) rad/s, acc (n, 3) m/s²; used (n, 3) gets the bias each one had.
+def track(state, params, win, pend, t, gyro, acc, corrected, start):
+    """Samples start.. of t (n,) s, gyro (n, 3) rad/s, acc (n, 3) m/s²; corrected (n, 3) gets each gyro less
+    the bias it had.
 
     Returns (i, DONE) at the end, or (i, why) where Python must act before sample i goes on.
     """
@@ -154,7 +155,7 @@ def track(state, params, win, pend, t, gyro, acc, used, start):
             if not _room(pend, s.p0, s.p1):
                 return i, GROW_PENDING
             for k in range(3):
-                used[i, k] = s.bias[k]
+                corrected[i, k] = gyro[i, k] - s.bias[k]
             finite = math.isfinite(ti)
             for k in range(3):
                 finite = finite and math.isfinite(gyro[i, k]) and math.isfinite(acc[i, k])

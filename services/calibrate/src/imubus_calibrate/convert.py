@@ -68,6 +68,11 @@ class Conversion:
             self._to_si[3 + i, 3 + axis] = (1.0 if a[0] == "+" else -1.0) * DEG
         self.has_z = 2 in self._axis
         self._gyro_axes = np.array([1.0, 1.0, 1.0 if self.has_z else 0.0])  # a bias on an absent axis is not applied
+        # The kernel's per-call arguments that do not change, made once.
+        self._z_absent = 0 if self.has_z else messages.GYRO_Z_ABSENT
+        self._add_flags: dict[int, np.uint32] = {}  # z_absent | extra_flags, per extra_flags
+        self._no_bias = np.zeros(3)
+        self._bus_id = np.uint32(self.calibration_id)
 
     @property
     def calibration_id(self) -> int:
@@ -145,16 +150,19 @@ class Conversion:
                   calibration_id: int | None = None) -> tuple[np.ndarray, int]:
         """calibrate_batch(), and how many of its samples are not finite."""
         # One layout (contiguous, writable, the RAW dtype), as decoded payloads are: the kernel is
-        # then compiled (and loaded) for that one only.
-        raw = np.require(raw, dtype=messages.RAW, requirements=["C", "W"])
-        bias = np.zeros(3) if bias_rad_s is None else np.asarray(bias_rad_s, dtype=float) * self._gyro_axes
-        z_absent = 0 if self.has_z else messages.GYRO_Z_ABSENT
+        # then compiled (and loaded) for that one only. Checked by identity first: a live service
+        # converts one sample a message, and np.require's dtype comparison costs more than that.
+        if raw.dtype is not messages.RAW or not raw.flags.c_contiguous or not raw.flags.writeable:
+            raw = np.require(raw, dtype=messages.RAW, requirements=["C", "W"])
+        bias = self._no_bias if bias_rad_s is None else np.asarray(bias_rad_s, dtype=float) * self._gyro_axes
+        flags = self._add_flags.get(extra_flags)
+        if flags is None:
+            flags = self._add_flags[extra_flags] = np.uint32(self._z_absent | extra_flags)
         out = np.empty(len(raw), dtype=messages.CALIBRATED)
         non_finite = calibrate_rows(
             raw, self._channel_index, self._vref, self._full_scale, self._zero, self._per_unit, self._invert,
-            self._limit, self._stops, self._sensor_flag, self._to_si, self._si_offset,
-            np.uint32(z_absent | extra_flags), bias,
-            np.uint32(self.calibration_id if calibration_id is None else calibration_id), out)
+            self._limit, self._stops, self._sensor_flag, self._to_si, self._si_offset, flags, bias,
+            self._bus_id if calibration_id is None else np.uint32(calibration_id), out)
         return out, non_finite
 
 

@@ -1,0 +1,87 @@
+"""What one message costs a stage hot (back to back) and woken (after a pause, as a live service runs it).
+
+    .venv/bin/python bench/wake.py [--messages 3000] [--pause-ms 1]
+
+A live service at 1 kHz, batch 1, sleeps between messages: each message is handled by a thread that
+has just woken, with its caches cold from the other processes that ran meanwhile. A tight loop over
+the same work measures it hot. For each piece of per-message work of the calibrate and fuse stages
+(one sample per message, the simulator's data), this prints the median CPU time of the handling
+thread (µs) hot and woken after --pause-ms, and their ratio. "call" is an empty Python function call:
+what waking alone adds. The bare relay of bench/latency.py does none of this work; the gap between the
+stages' cost in latency.py and the relay's is what these pieces cost woken.
+"""
+
+import argparse
+import statistics
+import time
+
+from imubus_acquire.sim import Simulator
+from imubus_calibrate.bias import BiasTracker
+from imubus_calibrate.convert import Conversion
+from imubus_calibrate.profiles import load_profile
+from imubus_contract import codec
+from imubus_contract.messages import Kind
+from imubus_fuse import attitude, filters
+
+
+def pieces(n: int):
+    """(name, function of the message index) for each piece of per-message work, on n messages of one sample."""
+    raw, _ = Simulator(1000.0, 0).next_batch(n, 0)
+    raw["t_host_ns"] = raw["t_sensor_ns"]
+    conversion = Conversion(load_profile("acc_gyro"))
+    tracker = BiasTracker()
+    raw_payloads = [codec.encode(Kind.RAW, raw[i:i + 1]) for i in range(n)]
+    calibrated = [conversion.calibrate(raw[i:i + 1])[0] for i in range(n)]
+    cal_payloads = [codec.encode(Kind.CALIBRATED, c) for c in calibrated]
+    runner = attitude.Runner(filters.create("inertial"))
+
+    def fuse(i):
+        c = calibrated[i]
+        return attitude.records(runner.run(c["t_sensor_ns"], c["gyro"], c["acc"], c["flags"], c["calibration_id"]), c)
+
+    def bias(i):
+        c = calibrated[i]
+        return tracker.update(c["t_sensor_ns"] / 1e9, c["gyro"], c["acc"])
+
+    return [
+        ("call", lambda i: None),
+        ("decode RAW", lambda i: codec.decode(raw_payloads[i], expected=Kind.RAW)),
+        ("convert", lambda i: conversion.calibrate(raw[i:i + 1])),
+        ("bias tracker", bias),
+        ("encode CALIBRATED", lambda i: codec.encode(Kind.CALIBRATED, calibrated[i])),
+        ("decode CALIBRATED", lambda i: codec.decode(cal_payloads[i], expected=Kind.CALIBRATED)),
+        ("fuse (inertial) + records", fuse),
+    ]
+
+
+def cost_us(work, n: int, pause_s: float) -> float:
+    """Median thread CPU time of work(i) over n calls, µs, each after a sleep of pause_s (0: back to back)."""
+    clock, times = time.thread_time_ns, []
+    for i in range(n):
+        if pause_s:
+            time.sleep(pause_s)
+        t0 = clock()
+        work(i)
+        times.append(clock() - t0)
+    return statistics.median(times) / 1e3
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--messages", type=int, default=3000, help="messages per measurement")
+    p.add_argument("--pause-ms", type=float, default=1.0, help="sleep before each woken message, ms")
+    args = p.parse_args()
+    if args.messages < 10 or not args.pause_ms > 0:
+        p.error("--messages must be at least 10 and --pause-ms positive")
+    print(f"{'work per message':28s} {'hot us':>8s} {'woken us':>9s} {'ratio':>6s}")
+    for name, work in pieces(args.messages):
+        cost_us(work, min(args.messages, 200), 0.0)  # loads compiled code and warms the allocator
+        hot, woken = cost_us(work, args.messages, 0.0), cost_us(work, args.messages, args.pause_ms / 1e3)
+        print(f"{name:28s} {hot:8.1f} {woken:9.1f} {woken / hot if hot else float('nan'):6.1f}")
+    print(f"woken: each call after a {args.pause_ms:g} ms sleep; CPU time of this thread (user + system), median")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
