@@ -88,7 +88,7 @@ class Runner:
             self._without_z_gyro()
         inp = np.empty(n, dtype=SAMPLE)
         if n:
-            t_last = t[0] if self._t_last is None else t.dtype.type(self._t_last)
+            t_last = t[0] if self._t_last is None else self._t_last  # a scalar of t's own type
             _inputs(t, t_last, 1e-9 if t.dtype.kind in "iu" else 1.0, in_flags,
                     np.asarray(gyro, dtype=float).reshape(n, 3), np.asarray(acc, dtype=float).reshape(n, 3), inp)
         out = self.filter.run_samples(inp)
@@ -96,7 +96,7 @@ class Runner:
         bias = np.zeros((n, 3))
         last = _outputs(flags, bias if out.bias is None else np.asarray(out.bias, dtype=np.float64), bias)
         if last >= 0:
-            self._t_last = t[last].item()
+            self._t_last = t[last]
         return Result(up=np.ascontiguousarray(out.up), q=np.ascontiguousarray(out.q), bias=bias, flags=flags)
 
 
