@@ -55,12 +55,22 @@ def run_source(zs, stop: threading.Event, key: str, rate_hz: float, batch: int) 
 def run_relay(zs, stop: threading.Event, sub_key: str, pub_key: str) -> None:
     """Republish every payload from sub_key on pub_key unchanged, until stop is set."""
     pub = zs.declare_publisher(pub_key, congestion_control=zenoh.CongestionControl.BLOCK)
-    sub = zs.declare_subscriber(sub_key, lambda sample: pub.put(sample.payload))
+    busy = threading.Lock()  # held while a payload is republished: the publisher is undeclared between two
+    closed = False
+
+    def republish(sample) -> None:
+        with busy:
+            if not closed:
+                pub.put(sample.payload)
+
+    sub = zs.declare_subscriber(sub_key, republish)
     try:
         while not stop.wait(0.5):  # a timed wait: a SIGINT during an untimed one was seen left unserved
             pass
     finally:
         sub.undeclare()
+        with busy:  # a payload still queued for the callback would be put on an undeclared publisher
+            closed = True
         pub.undeclare()
 
 
