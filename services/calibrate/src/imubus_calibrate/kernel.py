@@ -1,6 +1,7 @@
 """The per-sample conversion of counts to SI units, compiled: at a sample per message a chain of numpy
 calls on one row costs far more than its arithmetic (Conversion.calibrate_batch of one sample: 69 µs
-with numpy, 16 µs with a loop over the counts, 13.5 µs with the records filled and checked here too)."""
+with numpy, 16 µs with a loop over the counts, 11 µs with the records filled and checked here too and
+the constant arguments made once)."""
 
 import numba
 import numpy as np
