@@ -145,10 +145,13 @@ def _rate_error(arrivals, samples_per_payload, expected_hz):
     return float(np.median(rates)) / expected_hz - 1
 
 
-@pytest.mark.parametrize("speed, seconds", [(1, 6), (10, 30)])
-def test_replay_keeps_the_recorded_timing(rendezvous, tmp_path, speed, seconds):
+# Five samples a payload at speed 10: with one, 4000 payloads/s (raw and truth) through the replay
+# and the test's own router and recorder measured the machine's load rather than the pacing, 2 %
+# fast in one CI run and 8 to 45 % slow beside two busy loops.
+@pytest.mark.parametrize("speed, seconds, batch", [(1, 6, 1), (10, 30, 5)])
+def test_replay_keeps_the_recorded_timing(rendezvous, tmp_path, speed, seconds, batch):
     device = f"timing{speed}"
-    path = _write_sim_recording(tmp_path / "r.mcap", device, seconds, 200.0)
+    path = _write_sim_recording(tmp_path / "r.mcap", device, seconds, 200.0, batch=batch)
     rec = BusRecorder(rendezvous.session, device, tmp_path / "out.mcap")
     try:
         acquire = start_service("imubus_acquire", rendezvous.service_args(device) + [
@@ -160,7 +163,7 @@ def test_replay_keeps_the_recorded_timing(rendezvous, tmp_path, speed, seconds):
         rec.close()
     raw = rec.records(keys.raw(device))
     assert len(raw) == seconds * 200 and raw["seq"].tolist() == list(range(seconds * 200))
-    error = _rate_error(rec.arrivals[keys.raw(device)], 1, 200.0 * speed)
+    error = _rate_error(rec.arrivals[keys.raw(device)], batch, 200.0 * speed)
     print(f"speed {speed}: mean rate error {error * 100:+.3f} %")
     assert abs(error) < 0.01
     # t_host_ns on the replay's clock: the recorded spacing divided by the speed, from the replay's start.
@@ -172,7 +175,7 @@ def test_replay_keeps_the_recorded_timing(rendezvous, tmp_path, speed, seconds):
 
 def test_a_clip_loops_with_each_lap_flagged_restart(rendezvous, tmp_path):
     device = "loop"
-    path = _write_sim_recording(tmp_path / "r.mcap", device, 5, 200.0, truth=False)
+    path = _write_sim_recording(tmp_path / "r.mcap", device, 5, 200.0, batch=5, truth=False)
     rec = BusRecorder(rendezvous.session, device, tmp_path / "out.mcap")
     try:
         acquire = start_service("imubus_acquire", rendezvous.service_args(device) + [
@@ -191,7 +194,7 @@ def test_a_clip_loops_with_each_lap_flagged_restart(rendezvous, tmp_path):
         assert lap["seq"].tolist() == list(range(200, 600))  # 1 s to 3 s of a 200 Hz recording
     # The laps follow each other one sample interval apart, as if the clip went on.
     assert np.all(np.diff(raw["t_host_ns"]) == 500_000)
-    assert abs(_rate_error(rec.arrivals[keys.raw(device)], 1, 2000.0)) < 0.02
+    assert abs(_rate_error(rec.arrivals[keys.raw(device)], 5, 2000.0)) < 0.02
 
 
 def test_speed_max_of_a_minute_at_1_khz_loses_nothing(rendezvous, tmp_path):
