@@ -7,8 +7,8 @@ noise of a consumer MEMS IMU) at the given rate. For each algorithm:
 - offline: imubus_fuse.attitude.run over the whole recording, once to load any compiled code,
   then --runs times; the median samples/s is reported;
 - update: µs per sample of Filter.update() called once per sample (the per-sample interface);
-- batch 1: µs per sample of attitude.Runner.run() given one sample at a time, what the live
-  service does with a message holding one sample (median over the samples of --live-samples).
+- batch 1: µs per sample of attitude.Runner.fuse() given one CALIBRATED record at a time, what the
+  live service does with a message holding one sample (median over the samples of --live-samples).
 """
 
 import argparse
@@ -17,6 +17,7 @@ import sys
 import time
 
 import numpy as np
+from imubus_contract import messages
 
 from imubus_fuse import attitude, filters
 
@@ -58,14 +59,16 @@ def update_us(name: str, t, gyro, acc, n: int) -> float:
 
 
 def batch_one_us(name: str, t, gyro, acc, n: int) -> float:
-    """Median µs of Runner.run() on a batch of one sample: the live path per message."""
+    """Median µs of Runner.fuse() on one CALIBRATED record: the live path per message."""
+    batch = messages.empty(messages.Kind.CALIBRATED, len(t))
+    batch["t_sensor_ns"], batch["gyro"], batch["acc"] = t, gyro, acc
     runner = attitude.Runner(filters.create(name))
     for i in range(min(n, 200)):
-        runner.run(t[i:i + 1], gyro[i:i + 1], acc[i:i + 1])
+        runner.fuse(batch[i:i + 1])
     costs = []
     for i in range(200, 200 + n):
         start = time.perf_counter()
-        runner.run(t[i:i + 1], gyro[i:i + 1], acc[i:i + 1])
+        runner.fuse(batch[i:i + 1])
         costs.append(time.perf_counter() - start)
     return statistics.median(costs) * 1e6
 

@@ -36,8 +36,7 @@ def pieces(n: int):
     runner = attitude.Runner(filters.create("inertial"))
 
     def fuse(i):
-        c = calibrated[i]
-        return attitude.records(runner.run(c["t_sensor_ns"], c["gyro"], c["acc"], c["flags"], c["calibration_id"]), c)
+        return runner.fuse(calibrated[i])
 
     def bias(i):
         c = calibrated[i]

@@ -1,19 +1,15 @@
 """Run a filter over a batch of samples and fill ATTITUDE records from its outputs (pure, no I/O)."""
 
 import dataclasses
-import math
 from dataclasses import dataclass
 
 import numpy as np
 from imubus_contract import messages
-from imubus_contract.messages import (ACC_SATURATED, GAP, GYRO_SATURATED, GYRO_Z_ABSENT, HAS_BIAS,
-                                      INPUT_REJECTED, RESTART, ZERO_RATE_UNCALIBRATED)
+from imubus_contract.messages import GYRO_Z_ABSENT, HAS_BIAS, INPUT_REJECTED, RESTART
 
 from .filters.base import SAMPLE, Filter
+from .filters.driver import give, take
 from .filters.geometry import kernel
-
-# Input flags that still describe the attitude computed from the sample, so they are passed on.
-PASSED_ON = np.uint32(GAP | RESTART | ZERO_RATE_UNCALIBRATED | ACC_SATURATED | GYRO_SATURATED | GYRO_Z_ABSENT)
 
 
 @dataclass
@@ -56,28 +52,64 @@ class Runner:
         """
         n = len(t)
         flags = np.zeros(n, dtype=np.uint32) if in_flags is None else np.asarray(in_flags, dtype=np.uint32)
-        if calibration_id is None:
-            ids, before = np.zeros(n, dtype=np.int64), 0
-        else:
-            ids = np.asarray(calibration_id, dtype=np.int64)
-            first = int(ids[0]) if n else 0
-            before = first if self._calibration is None else self._calibration  # a run's first id is no change
-            if n:
-                self._calibration = int(ids[-1])
-        starts, flagged, changes = _starts(flags, ids, before, self._t_last is None)
-        self.stream_restarts += flagged
-        self.restarts += changes
+        ids = np.zeros(n, dtype=np.int64) if calibration_id is None else np.asarray(calibration_id, dtype=np.int64)
+        starts = self._starts(flags, ids)
         if not len(starts):
             return self._segment(t, gyro, acc, flags)
+        parts = [self._segment(t[a:b], gyro[a:b], acc[a:b], flags[a:b]) for a, b in self._split(starts, n)]
+        return Result(*(np.concatenate([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(Result)))
+
+    def fuse(self, batch: np.ndarray) -> np.ndarray:
+        """run() on CALIBRATED records, as the live service gets them: their ATTITUDE records (records()'s).
+
+        A compiled filter takes the records and fills the ATTITUDE records in one call: at one sample
+        a message, the calls from Python cost more than the filter's arithmetic.
+        """
+        n = len(batch)
+        out = np.empty(n, dtype=messages.ATTITUDE)
+        if not n:
+            return out
+        starts = self._starts(batch["flags"], batch["calibration_id"])
+        if not len(starts):
+            self._fuse(batch, out)
+        else:
+            for a, b in self._split(starts, n):
+                self._fuse(batch[a:b], out[a:b])
+        return out
+
+    def _starts(self, flags, ids) -> np.ndarray:
+        """Where in a batch the filter starts afresh (see run()); counts the restarts, keeps the last calibration id."""
+        if not len(flags):
+            return np.zeros(0, dtype=np.int64)
+        before = ids[0] if self._calibration is None else self._calibration  # a run's first id is no change
+        starts, flagged, changes, self._calibration = _starts(flags, ids, before, self._t_last is None)
+        self.stream_restarts += flagged
+        self.restarts += changes
+        return starts
+
+    def _split(self, starts: np.ndarray, n: int):
+        """The segments (a, b) of a batch of n samples between starts; resets the filter at each start."""
         at = starts.tolist()
         bounds = sorted({0, n, *at})
-        parts = []
         for a, b in zip(bounds[:-1], bounds[1:]):
             if a in at:
                 self.filter.reset()
                 self._t_last = None
-            parts.append(self._segment(t[a:b], gyro[a:b], acc[a:b], flags[a:b]))
-        return Result(*(np.concatenate([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(Result)))
+            yield a, b
+
+    def _fuse(self, src: np.ndarray, out: np.ndarray) -> None:
+        """fuse() over records of one calibration: the filter's fuse_records, or _segment() and records()."""
+        if self._t_last is None and src["flags"][0] & GYRO_Z_ABSENT:
+            self._without_z_gyro()
+        fuse_records = getattr(self.filter, "fuse_records", None)
+        if fuse_records is None:
+            r = self._segment(src["t_sensor_ns"], src["gyro"], src["acc"], src["flags"])
+            _fill(r.up, r.q, r.bias, r.flags, src, out)
+            return
+        t_last = src["t_sensor_ns"][0] if self._t_last is None else self._t_last
+        last, t = fuse_records(src, out, t_last)
+        if last >= 0:
+            self._t_last = t
 
     def _segment(self, t, gyro, acc, in_flags) -> Result:
         """run() over samples of one calibration: the filter's run_samples (update() per sample, at compiled
@@ -104,13 +136,14 @@ class Runner:
 def _starts(flags, ids, before, first):
     """Where the filter starts afresh: samples flagged RESTART, and those whose calibration id differs from
     the one before (before: the id before the first sample); (their indices, the RESTART flags that are
-    stream restarts: all but one on the first sample of a run (first), the calibration changes)."""
+    stream restarts: all but one on the first sample of a run (first), the calibration changes, the last id)."""
     out = np.empty(len(flags), dtype=np.int64)
     k = flagged = changes = 0
+    last = np.int64(before)
     for i in range(len(flags)):
         restart = (flags[i] & RESTART) != 0
-        change = ids[i] != before
-        before = ids[i]
+        change = ids[i] != last
+        last = np.int64(ids[i])
         if restart and not (first and i == 0):
             flagged += 1
         if change:
@@ -118,22 +151,17 @@ def _starts(flags, ids, before, first):
         if restart or change:
             out[k] = i
             k += 1
-    return out[:k], flagged, changes
+    return out[:k], flagged, changes, last
 
 
 @kernel
 def _inputs(t, t_last, scale, flags, gyro, acc, inp):
     """The filter's SAMPLE records: the readings, dt = (t[i] - the time before it) * scale, s (t_last before
-    the first), and which readings it may trust: not a saturated accelerometer, not a saturated gyro."""
+    the first), and which readings it may trust (driver.take)."""
     before = t_last
     for i in range(len(t)):
-        r = inp[i]
-        for k in range(3):
-            r.gyro[k], r.acc[k] = gyro[i, k], acc[i, k]
-        r.dt = (t[i] - before) * scale
+        take(inp[i], gyro[i], acc[i], (t[i] - before) * scale, flags[i])
         before = t[i]
-        r.acc_ok = 1.0 if (flags[i] & ACC_SATURATED) == 0 else 0.0
-        r.gyro_ok = 1.0 if (flags[i] & GYRO_SATURATED) == 0 else 0.0
 
 
 @kernel
@@ -155,7 +183,7 @@ def run(filter: Filter, t, gyro, acc, in_flags=None) -> Result:
 
 
 def records(result: Result, source: np.ndarray | None = None) -> np.ndarray:
-    """ATTITUDE records from a Result; seq, times and the flags in PASSED_ON are copied from source."""
+    """ATTITUDE records from a Result; seq, times and the flags in driver.PASSED_ON are copied from source."""
     n = len(result.flags)
     out = np.empty(n, dtype=messages.ATTITUDE)
     if source is None:
@@ -168,20 +196,7 @@ def records(result: Result, source: np.ndarray | None = None) -> np.ndarray:
 
 @kernel
 def _fill(up, q, bias, flags, source, out):
-    """out[i] from the filter's outputs and source[i], in one compiled loop (a numpy call per field costs
-    more than the arithmetic of a small batch); roll and pitch as frames.roll_pitch_from_up."""
+    """out[i] from the filter's outputs and source[i] (driver.give), in one compiled loop: a numpy call per field
+    costs more than the arithmetic of a small batch."""
     for i in range(len(out)):
-        o, s = out[i], source[i]
-        rx, ry, rz = up[i, 0], up[i, 1], up[i, 2]
-        o.seq, o.t_sensor_ns, o.t_host_ns = s.seq, s.t_sensor_ns, s.t_host_ns
-        o.flags = flags[i] | (s.flags & PASSED_ON)
-        for k in range(4):
-            o.q[k] = q[i, k]
-        for k in range(3):
-            o.rest[k] = up[i, k]
-            o.bias[k] = bias[i, k]
-        o.axz, o.ayz = math.atan2(rx, rz), math.atan2(ry, rz)
-        o.axr = math.acos(min(max(rx, -1.0), 1.0))
-        o.ayr = math.acos(min(max(ry, -1.0), 1.0))
-        o.azr = math.acos(min(max(rz, -1.0), 1.0))
-        o.roll, o.pitch = math.atan2(ry, rz), math.atan2(-rx, math.hypot(ry, rz))
+        give(out[i], source[i], up[i], q[i], bias[i], flags[i])

@@ -164,9 +164,7 @@ class Pipeline:
 
     def _process(self, batch, batches: int = 1) -> None:
         try:
-            result = self.runner.run(batch["t_sensor_ns"], batch["gyro"], batch["acc"], batch["flags"],
-                                     batch["calibration_id"])
-            records = attitude.records(result, batch)
+            records = self.runner.fuse(batch)
         except Exception as e:  # the algorithm's own fault: it must not take the service down
             self._failed(batch, e)
             return
@@ -233,9 +231,7 @@ def warm(filt: Filter) -> None:
     merged["t_sensor_ns"] = np.arange(1, 9) * 5_000_000
     for sample in (decoded, merged):
         try:
-            runner = attitude.Runner(type(filt)(filt.params))
-            attitude.records(runner.run(sample["t_sensor_ns"], sample["gyro"], sample["acc"], sample["flags"],
-                                        sample["calibration_id"]), sample)
+            attitude.Runner(type(filt)(filt.params)).fuse(sample)
         except Exception:  # a filter that fails is counted and handled when it fails live, not here
             return
 

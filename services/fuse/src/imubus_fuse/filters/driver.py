@@ -19,8 +19,18 @@ update() and run_samples() (run_batch()'s) both call that wrapper, so the live a
 code. loop is inlined rather than given the functions as arguments at run time because numba
 caches a function that receives functions as values under a new key in every process (each start
 would compile again), while an inlined loop is compiled into the filter's own, cacheable wrapper.
-numba's cache does not see edits to this file from the filters' caches: after changing it, remove
-the __pycache__ directories of the filters (or touch their files).
+
+A second wrapper takes the live service's records, CALIBRATED in and ATTITUDE out, in one call
+(fuse_records()): at one sample a message, each call from Python costs more than a step.
+
+    @kernel
+    def _records(s, flat, fresh, p, src, inp, res, out, counts, t_last):
+        return driver.records(_init, _step, _output, s, flat, fresh, p, src, inp, res, out, counts,
+                              HAS_BIAS_OR_0, t_last)
+
+numba's cache does not see edits to this file from the filters' caches (it keys them on the content
+of the file that defines the cached function): after changing it, remove the __pycache__ directories
+of the filters.
 """
 
 import math
@@ -28,7 +38,8 @@ from typing import ClassVar
 
 import numba
 import numpy as np
-from imubus_contract.messages import ACC_IGNORED, GAP, GYRO_SKIPPED, HAS_BIAS, INPUT_REJECTED
+from imubus_contract.messages import (ACC_IGNORED, ACC_SATURATED, GAP, GYRO_SATURATED, GYRO_SKIPPED, GYRO_Z_ABSENT,
+                                      HAS_BIAS, INPUT_REJECTED, RESTART, ZERO_RATE_UNCALIBRATED)
 
 from .base import IDENTITY, REASONS, SAMPLE, UP, Batch, Filter, ParamError
 from .geometry import kernel, norm3
@@ -38,6 +49,9 @@ MAX_GYRO = 100.0  # rad/s; about 5700 deg/s, far beyond any gyro's range
 
 # One sample out; every field float64 so that update() reads it as one flat array.
 OUTPUT = np.dtype([("up", "<f8", 3), ("q", "<f8", 4), ("bias", "<f8", 3), ("flags", "<f8")])
+
+# Input flags that still describe the attitude computed from the sample, so they are passed on.
+PASSED_ON = np.uint32(GAP | RESTART | ZERO_RATE_UNCALIBRATED | ACC_SATURATED | GYRO_SATURATED | GYRO_Z_ABSENT)
 
 # What the guard decides for a sample.
 REJECT, WAIT, INIT, STEP = 0, 1, 2, 3  # WAIT: not initialised and no trusted accelerometer yet
@@ -184,6 +198,58 @@ def loop(init, step, output, s, flat, fresh, p, inp, out, counts, has_bias):
         o.flags = flags
 
 
+# -- records in, records out -------------------------------------------------------------------------
+@numba.njit(inline="always")
+def take(r, gyro, acc, dt, flags):
+    """SAMPLE record r from one sample's readings (rad/s, m/s²), dt (s) and flags: a saturated reading is not
+    trusted."""
+    for k in range(3):
+        r.gyro[k], r.acc[k] = gyro[k], acc[k]
+    r.dt = dt
+    r.acc_ok = 1.0 if (flags & ACC_SATURATED) == 0 else 0.0
+    r.gyro_ok = 1.0 if (flags & GYRO_SATURATED) == 0 else 0.0
+
+
+@numba.njit(inline="always")
+def give(o, c, up, q, bias, flags):
+    """ATTITUDE record o from a filter's outputs (its flags) and the sample's record c: seq, times and the
+    flags in PASSED_ON copied, the bias where HAS_BIAS is set, roll and pitch as frames.roll_pitch_from_up."""
+    rx, ry, rz = up[0], up[1], up[2]
+    o.seq, o.t_sensor_ns, o.t_host_ns = c.seq, c.t_sensor_ns, c.t_host_ns
+    o.flags = flags | (c.flags & PASSED_ON)
+    has = (flags & HAS_BIAS) != 0
+    for k in range(4):
+        o.q[k] = q[k]
+    for k in range(3):
+        o.rest[k] = up[k]
+        o.bias[k] = bias[k] if has else 0.0
+    o.axz, o.ayz = math.atan2(rx, rz), math.atan2(ry, rz)
+    o.axr = math.acos(min(max(rx, -1.0), 1.0))
+    o.ayr = math.acos(min(max(ry, -1.0), 1.0))
+    o.azr = math.acos(min(max(rz, -1.0), 1.0))
+    o.roll, o.pitch = math.atan2(ry, rz), math.atan2(-rx, math.hypot(ry, rz))
+
+
+@numba.njit(inline="always", error_model="numpy")
+def records(init, step, output, s, flat, fresh, p, src, inp, res, out, counts, has_bias, t_last):
+    """loop() from CALIBRATED records src to ATTITUDE records out; (index of the last accepted sample or -1, its
+    time). inp and res are scratch SAMPLE and OUTPUT records as long as src; t_last is the time (ns) before
+    the first sample. The caller splits a batch where the filter restarts."""
+    before = t_last
+    for i in range(len(src)):
+        c = src[i]
+        take(inp[i], c.gyro, c.acc, (c.t_sensor_ns - before) * 1e-9, c.flags)
+        before = c.t_sensor_ns
+    loop(init, step, output, s, flat, fresh, p, inp, res, counts, has_bias)
+    last, t = -1, t_last
+    for i in range(len(src)):
+        flags = np.uint32(res[i].flags)
+        if not flags & INPUT_REJECTED:
+            last, t = i, src[i].t_sensor_ns
+        give(out[i], src[i], res[i].up, res[i].q, res[i].bias, flags)
+    return last, t
+
+
 def state_dtype(*fields) -> np.dtype:
     """A kernel state record: 'initialised' first, then the fields (name, shape; () a scalar), all float64."""
     return np.dtype([("initialised", "<f8")] + [(name, "<f8", shape) for name, shape in fields])
@@ -219,14 +285,15 @@ def as_dict(record) -> dict:
 class KernelFilter(Filter):
     """A filter whose state is a typed record moved by compiled code, through the driver's loop.
 
-    Subclasses set STATE (state_dtype(...)), _loop (their cached wrapper of loop, see the module
-    docstring) and has_bias, and may override fresh() (the state of a new filter; zeros by default)
+    Subclasses set STATE (state_dtype(...)), _loop and _records (their cached wrappers of loop and
+    records, see the module docstring) and has_bias, and may override fresh() (the state of a new filter; zeros by default)
     and pack() (the parameters record; by default one SI field per parameter). The outputs of a
     fresh state must be up (0, 0, 1) and the identity quaternion.
     """
 
     STATE: ClassVar[np.dtype] = state_dtype()
     _loop: ClassVar = None
+    _records: ClassVar = None
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
@@ -306,6 +373,18 @@ class KernelFilter(Filter):
             self._keep(out[-1])
         return Batch(up=out["up"], q=out["q"], bias=out["bias"] if self.has_bias else None,
                      flags=out["flags"].astype(np.uint32))
+
+    def fuse_records(self, src: np.ndarray, out: np.ndarray, t_last: int) -> tuple[int, int]:
+        """Fuse CALIBRATED records src into ATTITUDE records out (as long), t_last the time before src[0] (ns);
+        (index of the last accepted sample or -1, its time or t_last)."""
+        n = len(src)
+        # One sample, as live at 1 kHz: the filter's own scratch records, no allocation.
+        inp, res = (self._in, self._out) if n == 1 else (np.empty(n, dtype=SAMPLE), np.empty(n, dtype=OUTPUT))
+        last, t = type(self)._records(self._s, self._flat, self._fresh, self._p, src, inp, res, out, self._counts,
+                                      t_last)
+        if n:
+            self._keep(None if n == 1 else res[-1])
+        return last, t
 
     def _keep(self, o=None) -> int:
         """The outputs of the last sample (an OUTPUT record; default: update()'s) as the filter's up, quaternion

@@ -342,6 +342,11 @@ def _loop(s, flat, fresh, p, inp, out, counts):
     driver.loop(_init, _step, _output, s, flat, fresh, p, inp, out, counts, True)
 
 
+@kernel
+def _records(s, flat, fresh, p, src, inp, res, out, counts, t_last):
+    return driver.records(_init, _step, _output, s, flat, fresh, p, src, inp, res, out, counts, True, t_last)
+
+
 @register
 class Inertial(driver.KernelFilter):
     """Accelerometer low-passed in the gyro's almost-inertial frame, with rest and motion gyro-bias estimation.
@@ -363,6 +368,7 @@ class Inertial(driver.KernelFilter):
     STATE = STATE
     has_bias = True
     _loop = _loop
+    _records = _records
 
     def fresh(self, s) -> None:
         s["q_g"][0] = s["q_a"][0] = 1.0

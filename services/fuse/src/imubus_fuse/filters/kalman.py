@@ -323,6 +323,11 @@ def _loop(s, flat, fresh, p, inp, out, counts):
     driver.loop(_init, _step, _output, s, flat, fresh, p, inp, out, counts, True)
 
 
+@kernel
+def _records(s, flat, fresh, p, src, inp, res, out, counts, t_last):
+    return driver.records(_init, _step, _output, s, flat, fresh, p, src, inp, res, out, counts, True, t_last)
+
+
 @register
 class Kalman(driver.KernelFilter):
     """An extended Kalman filter on the gravity direction and the gyro bias, robust to linear acceleration.
@@ -339,6 +344,7 @@ class Kalman(driver.KernelFilter):
     STATE = STATE
     has_bias = True
     _loop = _loop
+    _records = _records
 
     def fresh(self, s) -> None:
         s["x"][2] = 1.0  # up = z

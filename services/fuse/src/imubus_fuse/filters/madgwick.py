@@ -64,6 +64,11 @@ def _loop(s, flat, fresh, p, inp, out, counts):
     driver.loop(_init, _step, _output, s, flat, fresh, p, inp, out, counts, False)
 
 
+@kernel
+def _records(s, flat, fresh, p, src, inp, res, out, counts, t_last):
+    return driver.records(_init, _step, _output, s, flat, fresh, p, src, inp, res, out, counts, False, t_last)
+
+
 @register
 class Madgwick(driver.KernelFilter):
     """Madgwick et al. (2011), 6D: gyro integration plus a fixed-rate gradient step towards the accelerometer.
@@ -77,6 +82,7 @@ class Madgwick(driver.KernelFilter):
     Params = MadgwickParams
     STATE = STATE
     _loop = _loop
+    _records = _records
 
     def fresh(self, s) -> None:
         s["q"] = (1.0, 0.0, 0.0, 0.0)

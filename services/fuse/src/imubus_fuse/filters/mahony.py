@@ -81,6 +81,11 @@ def _loop(s, flat, fresh, p, inp, out, counts):
     driver.loop(_init, _step, _output, s, flat, fresh, p, inp, out, counts, True)
 
 
+@kernel
+def _records(s, flat, fresh, p, src, inp, res, out, counts, t_last):
+    return driver.records(_init, _step, _output, s, flat, fresh, p, src, inp, res, out, counts, True, t_last)
+
+
 @register
 class Mahony(driver.KernelFilter):
     """Mahony et al. (2008), 6D: the gyro integrated with a PI correction from the accelerometer.
@@ -94,6 +99,7 @@ class Mahony(driver.KernelFilter):
     STATE = STATE
     has_bias = True
     _loop = _loop
+    _records = _records
 
     def fresh(self, s) -> None:
         s["q"] = (1.0, 0.0, 0.0, 0.0)

@@ -114,6 +114,11 @@ def _loop(s, flat, fresh, p, inp, out, counts):
     driver.loop(_init, _step, _output, s, flat, fresh, p, inp, out, counts, False)
 
 
+@kernel
+def _records(s, flat, fresh, p, src, inp, res, out, counts, t_last):
+    return driver.records(_init, _step, _output, s, flat, fresh, p, src, inp, res, out, counts, False, t_last)
+
+
 @register
 class Starlino(driver.KernelFilter):
     """Rest(n) = normalize((Racc + w·Rgyro) / (1 + w)), Rgyro from the angles Axz, Ayz moved by the gyro."""
@@ -122,6 +127,7 @@ class Starlino(driver.KernelFilter):
     Params = StarlinoParams
     STATE = STATE
     _loop = _loop
+    _records = _records
 
     def fresh(self, s) -> None:
         s["rest"][2] = 1.0

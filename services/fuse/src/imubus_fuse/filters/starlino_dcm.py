@@ -195,8 +195,18 @@ def _loop(s, flat, fresh, p, inp, out, counts):
 
 
 @kernel
+def _records(s, flat, fresh, p, src, inp, res, out, counts, t_last):
+    return driver.records(_init, _step, _output, s, flat, fresh, p, src, inp, res, out, counts, False, t_last)
+
+
+@kernel
 def _loop_with_bias(s, flat, fresh, p, inp, out, counts):
     driver.loop(_init, _step, _output, s, flat, fresh, p, inp, out, counts, True)
+
+
+@kernel
+def _records_with_bias(s, flat, fresh, p, src, inp, res, out, counts, t_last):
+    return driver.records(_init, _step, _output, s, flat, fresh, p, src, inp, res, out, counts, True, t_last)
 
 
 @register
@@ -208,10 +218,12 @@ class StarlinoDcm(driver.KernelFilter):
     STATE = STATE
     FEATURES: dict = {}  # the family's switches this member turns on (see NEUTRAL)
     _loop = _loop
+    _records = _records
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
         cls._loop = _loop_with_bias if cls.has_bias else _loop
+        cls._records = _records_with_bias if cls.has_bias else _records
 
     def fresh(self, s) -> None:
         s["up"][2] = 1.0
