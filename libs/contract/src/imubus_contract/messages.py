@@ -81,8 +81,13 @@ DTYPES = {Kind.RAW: RAW, Kind.CALIBRATED: CALIBRATED, Kind.ATTITUDE: ATTITUDE, K
 
 
 def empty(kind: Kind, n: int) -> np.ndarray:
-    """A zeroed batch of n records of the given kind."""
-    return np.zeros(n, dtype=DTYPES[Kind(kind)])
+    """A zeroed, writable batch of n records of the given kind.
+
+    Over a zeroed bytearray: np.zeros and np.empty of a record dtype cost a few µs more, which a live
+    stage pays for every message of one sample.
+    """
+    dtype = DTYPES[kind] if kind in DTYPES else DTYPES[Kind(kind)]
+    return np.frombuffer(bytearray(n * dtype.itemsize), dtype=dtype)
 
 
 def copy(records: np.ndarray) -> np.ndarray:

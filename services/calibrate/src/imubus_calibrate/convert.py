@@ -158,7 +158,7 @@ class Conversion:
         flags = self._add_flags.get(extra_flags)
         if flags is None:
             flags = self._add_flags[extra_flags] = np.uint32(self._z_absent | extra_flags)
-        out = np.empty(len(raw), dtype=messages.CALIBRATED)
+        out = messages.empty(messages.Kind.CALIBRATED, len(raw))
         non_finite = calibrate_rows(
             raw, self._channel_index, self._vref, self._full_scale, self._zero, self._per_unit, self._invert,
             self._limit, self._stops, self._sensor_flag, self._to_si, self._si_offset, flags, bias,

@@ -66,7 +66,7 @@ class Runner:
         a message, the calls from Python cost more than the filter's arithmetic.
         """
         n = len(batch)
-        out = np.empty(n, dtype=messages.ATTITUDE)
+        out = messages.empty(messages.Kind.ATTITUDE, n)
         if not n:
             return out
         starts = self._starts(batch["flags"], batch["calibration_id"])
@@ -185,7 +185,7 @@ def run(filter: Filter, t, gyro, acc, in_flags=None) -> Result:
 def records(result: Result, source: np.ndarray | None = None) -> np.ndarray:
     """ATTITUDE records from a Result; seq, times and the flags in driver.PASSED_ON are copied from source."""
     n = len(result.flags)
-    out = np.empty(n, dtype=messages.ATTITUDE)
+    out = messages.empty(messages.Kind.ATTITUDE, n)
     if source is None:
         source = messages.empty(messages.Kind.CALIBRATED, n)
     _fill(np.ascontiguousarray(result.up, dtype=np.float64), np.ascontiguousarray(result.q, dtype=np.float64),
