@@ -92,5 +92,6 @@ def empty(kind: Kind, n: int) -> np.ndarray:
 
 def copy(records: np.ndarray) -> np.ndarray:
     """A writable copy of a 1-D record array, made by copying its bytes: ndarray.copy() of a record dtype
-    goes field by field, which costs several µs for one record."""
-    return np.frombuffer(bytearray(np.ascontiguousarray(records)), dtype=records.dtype)
+    goes field by field, and bytearray() of the array builds its buffer format first (6 µs for one
+    record, 2.7 through tobytes())."""
+    return np.frombuffer(bytearray(records.tobytes()), dtype=records.dtype)
