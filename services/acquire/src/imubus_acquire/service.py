@@ -231,12 +231,15 @@ def publish_sim(svc: Service, sim: Simulator, batch: int, speed: float = 1.0) ->
     options = dict(congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
     raw_pub = svc.session.declare_publisher(keys.raw(svc.device), **options)
     truth_pub = svc.session.declare_publisher(keys.truth(svc.device), **options)
-    svc.detail = {"source": "sim", "motion": sim.motion.script, "rate_hz": sim.rate_hz, "speed": speed,
-                  "batch": batch, "samples_published": 0,
-                  "behind_schedule": 0, "max_late_ms": 0.0}
+    schedule = Schedule(batch / (sim.rate_hz * speed), time.monotonic())
+    # Built when a status is published, not per batch: at a sample a batch that would cost more than the sample.
+    svc.detail = lambda: {"source": "sim", "motion": sim.motion.script, "rate_hz": sim.rate_hz, "speed": speed,
+                          "batch": batch, "samples_published": svc.counters["samples_published"],
+                          "behind_schedule": schedule.behind_episodes,
+                          "max_late_ms": round(schedule.max_late_s * 1e3, 3)}
     svc.ready()
     _await_subscriber(svc, raw_pub, svc.args.wait_subscriber)
-    schedule = Schedule(batch / (sim.rate_hz * speed), time.monotonic())
+    schedule.start = time.monotonic()
     end = math.inf if svc.args.duration is None else schedule.start + svc.args.duration
     last_warning = -math.inf
     first = True
@@ -261,9 +264,6 @@ def publish_sim(svc: Service, sim: Simulator, batch: int, speed: float = 1.0) ->
             raw_pub.put(codec.encode(Kind.RAW, raw))
             truth_pub.put(codec.encode(Kind.TRUTH, truth))
             svc.count("samples_published", batch)
-            svc.detail.update(samples_published=svc.detail["samples_published"] + batch,
-                              behind_schedule=schedule.behind_episodes,
-                              max_late_ms=round(schedule.max_late_s * 1e3, 3))
     finally:
         raw_pub.undeclare()
         truth_pub.undeclare()
