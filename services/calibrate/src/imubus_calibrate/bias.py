@@ -23,6 +23,7 @@ import math
 from dataclasses import dataclass, fields
 
 import numpy as np
+from imubus_contract import messages
 from imubus_contract.units import DEG
 
 from . import bias_kernel as kernel
@@ -73,7 +74,10 @@ class BiasTracker:
         self._win = np.empty((256, 4 + len(self._names)))  # the rest window's rows: t s, acc g, gyro deg/s
         self._pending = np.empty((256, 4))  # increments waiting for confirm_s more rest: t s, rad/s
         self.reset(bias_rad_s)
-        self.update(np.empty(0), np.empty((0, 3)), np.empty((0, 3)))  # loads (or compiles) the kernel now
+        # Load (or compile) the kernel now for the arrays it is given: seconds, and a CALIBRATED batch's fields.
+        self.update(np.empty(0), np.empty((0, 3)), np.empty((0, 3)))
+        live = messages.empty(messages.Kind.CALIBRATED, 0)
+        self.update(live["t_sensor_ns"], live["gyro"], live["acc"])
 
     def reset(self, bias_rad_s=None) -> None:
         """Start again from bias_rad_s (default zero), not at rest; also lifts a clamp."""
@@ -125,19 +129,24 @@ class BiasTracker:
         return {kernel.AT_REST: "", kernel.NO_SAMPLES: "no samples yet", kernel.START: "start",
                 kernel.NON_FINITE: "a non-finite sample"}[code]
 
-    def update(self, t_s, gyro, acc) -> np.ndarray:
-        """One batch: t (n,) s, gyro (n, 3) rad/s, acc (n, 3) m/s² -> gyro - bias (n, 3) rad/s.
+    def update(self, t, gyro, acc) -> np.ndarray:
+        """One batch: t (n,) s (float) or ns (integer), gyro (n, 3) rad/s, acc (n, 3) m/s² -> gyro - bias (n, 3)
+        rad/s.
 
         Each sample gets the bias in force before it (as FusionOffset); non-finite samples are
-        not at rest and come back non-finite.
+        not at rest and come back non-finite. The fields of a CALIBRATED batch go in as they are
+        (t_sensor_ns, gyro, acc), without copies.
         """
-        t = np.ascontiguousarray(t_s, dtype=np.float64).reshape(-1)
-        gyro = np.ascontiguousarray(gyro, dtype=np.float64).reshape(-1, 3)
-        acc = np.ascontiguousarray(acc, dtype=np.float64).reshape(-1, 3)
+        t = np.asarray(t).reshape(-1)
+        unit = 1e9 if t.dtype.kind in "iu" else 1.0
+        if unit == 1.0:
+            t = t.astype(np.float64, copy=False)
+        gyro = np.asarray(gyro, dtype=np.float64).reshape(-1, 3)
+        acc = np.asarray(acc, dtype=np.float64).reshape(-1, 3)
         if not len(t) == len(gyro) == len(acc):
             raise ValueError(f"bias tracking: {len(t)} times, {len(gyro)} gyro and {len(acc)} acc samples")
         corrected = np.empty((len(t), 3))
-        i, why = kernel.track(self._state, self._params, self._win, self._pending, t, gyro, acc, corrected, 0)
+        i, why = kernel.track(self._state, self._params, self._win, self._pending, t, unit, gyro, acc, corrected, 0)
         while why != kernel.DONE:
             s = self._state[0]
             if why == kernel.ASSESS:
@@ -148,5 +157,6 @@ class BiasTracker:
                 self._win = np.concatenate([self._win, np.empty_like(self._win)])
             else:
                 self._pending = np.concatenate([self._pending, np.empty_like(self._pending)])
-            i, why = kernel.track(self._state, self._params, self._win, self._pending, t, gyro, acc, corrected, i)
+            i, why = kernel.track(self._state, self._params, self._win, self._pending, t, unit, gyro, acc, corrected,
+                                  i)
         return corrected

@@ -138,15 +138,15 @@ def _push(s, p, win, t, acc, gyro):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def track(state, params, win, pend, t, gyro, acc, corrected, start):
-    """Samples start.. of t (n,) s, gyro (n, 3) rad/s, acc (n, 3) m/s²; corrected (n, 3) gets each gyro less
-    the bias it had.
+def track(state, params, win, pend, t, t_unit, gyro, acc, corrected, start):
+    """Samples start.. of t (n,) in units of 1/t_unit s (1.0: s; 1e9: ns), gyro (n, 3) rad/s, acc (n, 3) m/s²;
+    corrected (n, 3) gets each gyro less the bias it had.
 
     Returns (i, DONE) at the end, or (i, why) where Python must act before sample i goes on.
     """
     s, p = state[0], params[0]
     for i in range(start, t.shape[0]):
-        ti = t[i]
+        ti = t[i] / t_unit  # as numpy divides an array of ns by 1e9
         if s.pushed:
             s.pushed = 0  # resumed after the assessment: the rest of this sample's step
         else:

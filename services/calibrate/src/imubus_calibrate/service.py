@@ -97,7 +97,7 @@ class LiveCalibration:
                 if self.zero_rate_state == "measuring":
                     out["gyro"] -= self.tracker.bias  # held while the zero rate is measured
                 else:
-                    out["gyro"] = self.tracker.update(out["t_sensor_ns"] / 1e9, out["gyro"], out["acc"])
+                    out["gyro"] = self.tracker.update(out["t_sensor_ns"], out["gyro"], out["acc"])
                     self._log_bias_state()
         return out
 
