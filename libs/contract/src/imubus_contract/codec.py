@@ -48,7 +48,7 @@ def encode(kind: Kind, records: np.ndarray) -> bytes:
 
 def encode_split(kind: Kind, records: np.ndarray) -> list[bytes]:
     """Encode a batch of any size as as few payloads as the limits allow."""
-    step = max_records(kind)
+    step = _LAYOUT[kind][2] if kind in _LAYOUT else max_records(kind)  # Kind(kind) costs as much as encoding one record
     if len(records) <= step:
         return [encode(kind, records)]
     return [encode(kind, records[i:i + step]) for i in range(0, len(records), step)]
