@@ -1,6 +1,7 @@
 """Service runtime: session, liveliness token, status reports, counted errors, clean shutdown."""
 
 import argparse
+import gc
 import hashlib
 import hmac
 import json
@@ -161,6 +162,10 @@ class Service:
         """Declare the service running: its liveliness token tells others its subscriptions are in place."""
         self.state = "running"
         if self._token is None:
+            # What start-up made (modules, compiled code: 110,000 objects in fuse) lives as long as the
+            # service: frozen, the garbage collector's full passes no longer go through it (53 ms each,
+            # a stall of the stream every few tens of seconds).
+            gc.freeze()
             self._token = self.session.liveliness().declare_token(keys.alive(self.device, self.name))
 
     def wait(self) -> None:
