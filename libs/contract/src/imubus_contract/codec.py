@@ -48,7 +48,8 @@ def encode(kind: Kind, records: np.ndarray) -> bytes:
 
 def encode_split(kind: Kind, records: np.ndarray) -> list[bytes]:
     """Encode a batch of any size as as few payloads as the limits allow."""
-    step = _LAYOUT[kind][2] if kind in _LAYOUT else max_records(kind)  # Kind(kind) costs as much as encoding one record
+    # Looked up directly: max_records' Kind(kind) costs as much as encoding one record.
+    step = _LAYOUT[kind][2] if kind in _LAYOUT else max_records(kind)
     if len(records) <= step:
         return [encode(kind, records)]
     return [encode(kind, records[i:i + step]) for i in range(0, len(records), step)]

@@ -232,7 +232,7 @@ def publish_sim(svc: Service, sim: Simulator, batch: int, speed: float = 1.0) ->
     raw_pub = svc.session.declare_publisher(keys.raw(svc.device), **options)
     truth_pub = svc.session.declare_publisher(keys.truth(svc.device), **options)
     schedule = Schedule(batch / (sim.rate_hz * speed), time.monotonic())
-    # Built when a status is published, not per batch: at a sample a batch that would cost more than the sample.
+    # Built when a status is published: updated for every batch of one sample, it cost more than the sample.
     svc.detail = lambda: {"source": "sim", "motion": sim.motion.script, "rate_hz": sim.rate_hz, "speed": speed,
                           "batch": batch, "samples_published": svc.counters["samples_published"],
                           "behind_schedule": schedule.behind_episodes,

@@ -286,9 +286,9 @@ class KernelFilter(Filter):
     """A filter whose state is a typed record moved by compiled code, through the driver's loop.
 
     Subclasses set STATE (state_dtype(...)), _loop and _records (their cached wrappers of loop and
-    records, see the module docstring) and has_bias, and may override fresh() (the state of a new filter; zeros by default)
-    and pack() (the parameters record; by default one SI field per parameter). The outputs of a
-    fresh state must be up (0, 0, 1) and the identity quaternion.
+    records, see the module docstring) and has_bias, and may override fresh() (the state of a new
+    filter; zeros by default) and pack() (the parameters record; by default one SI field per
+    parameter). The outputs of a fresh state must be up (0, 0, 1) and the identity quaternion.
     """
 
     STATE: ClassVar[np.dtype] = state_dtype()
