@@ -40,7 +40,7 @@ def pieces(n: int):
 
     def bias(i):
         c = calibrated[i]
-        return tracker.update(c["t_sensor_ns"] / 1e9, c["gyro"], c["acc"])
+        return tracker.update(c["t_sensor_ns"], c["gyro"], c["acc"])  # as the service calls it
 
     return [
         ("call", lambda i: None),
@@ -49,7 +49,7 @@ def pieces(n: int):
         ("bias tracker", bias),
         ("encode CALIBRATED", lambda i: codec.encode(Kind.CALIBRATED, calibrated[i])),
         ("decode CALIBRATED", lambda i: codec.decode(cal_payloads[i], expected=Kind.CALIBRATED)),
-        ("fuse (inertial) + records", fuse),
+        ("fuse (inertial), Runner.fuse", fuse),
     ]
 
 

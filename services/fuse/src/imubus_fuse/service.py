@@ -221,8 +221,8 @@ class Pipeline:
 
 
 def warm(filt: Filter) -> None:
-    """Load the compiled code a live batch takes, for a batch as decoded (read-only) and as merged by a
-    worker, on a throwaway filter of the same kind: compiling on the first live batch stalls the stream."""
+    """Load the compiled code a live batch takes, for a batch as decoded and as merged by a worker, on a
+    throwaway filter of the same kind: compiling on the first live batch stalls the stream."""
     batch = messages.empty(Kind.CALIBRATED, 4)
     batch["t_sensor_ns"] = batch["t_host_ns"] = np.arange(1, 5) * 5_000_000
     batch["acc"] = (0.0, 0.0, 9.80665)
