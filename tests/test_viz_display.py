@@ -71,7 +71,7 @@ def test_1khz_becomes_twice_the_display_rate():
 
 
 @pytest.mark.parametrize("text, limit", [("256MB", "256MB"), ("1 GiB", "1GiB"), ("10%", "10%"),
-                                         ("60s", "4MB"), ("10min", "36MB"), ("1h", "216MB")])
+                                         ("10s", "600kB"), ("60s", "3600kB"), ("1h", "216000kB")])
 def test_viewer_history_takes_a_size_or_a_duration(text, limit):
     args = service.build_parser().parse_args(["--viewer-history", text])
     assert service.server_memory_limit(args) == limit

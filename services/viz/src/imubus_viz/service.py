@@ -36,7 +36,7 @@ DEFAULT_WEB_PORT = 9090
 DEFAULT_FOXGLOVE_PORT = 8765
 DEFAULT_CONNECT = f"rerun+http://127.0.0.1:{DEFAULT_GRPC_PORT}/proxy"
 DEFAULT_DISPLAY_RATE_HZ = 30.0
-DEFAULT_VIEWER_HISTORY = "60s"
+DEFAULT_VIEWER_HISTORY = "10s"
 FLUSH_TIMEOUT_S = 2.0
 WAKE_S = 0.05  # the worker takes the inbox this often: far below a flush period, far above a sample period
 _KINDS = {"raw": messages.Kind.RAW, "calibrated": messages.Kind.CALIBRATED,
@@ -131,7 +131,7 @@ def server_memory_limit(args) -> str:
     seconds = history_seconds(args.viewer_history)
     if seconds is None:
         return args.viewer_history
-    return f"{max(1, round(seconds * history_bytes_per_s(args.display_rate) / 1e6))}MB"
+    return f"{max(1, round(seconds * history_bytes_per_s(args.display_rate) / 1e3))}kB"
 
 
 def has_display(env=os.environ) -> bool:
