@@ -71,7 +71,9 @@ class Browser:
             if time.monotonic() > deadline or self.proc.poll() is not None:
                 raise RuntimeError(f"Chromium's DevTools did not answer on port {self.port}")
             time.sleep(0.2)
-        self.ws = connect(pages[0]["webSocketDebuggerUrl"], max_size=64 * 2**20, open_timeout=timeout)
+        # legacy: the connection is kept open across calls, not used as a context manager.
+        self.ws = connect(pages[0]["webSocketDebuggerUrl"], max_size=64 * 2**20, open_timeout=timeout,
+                          legacy=True)
         return self
 
     def call(self, method: str, timeout: float = 30.0, **params) -> dict:
@@ -107,14 +109,24 @@ class Browser:
         path.write_bytes(base64.b64decode(data))
         return path
 
-    def renderer_rss_bytes(self) -> int:
-        """Resident memory of the browser's processes (the viewer's WASM heap lives in a renderer), bytes."""
+    def live_lag_s(self, timeout: float = 10.0) -> tuple[float, float] | None:
+        """(s the newest data the viewer holds is behind now, s its time cursor is behind that); None before any."""
+        # host_time is the wall clock of acquisition: now minus the last host_time loaded is how far behind live.
+        timelines = viewer_timelines(bytes(self.eval(VIEWER_STATE_JS, timeout=timeout) or []))
+        now = time.time_ns()
+        host, sensor = timelines.get("host_time"), timelines.get("sensor_time")
+        if not (host and host["last"] and sensor and sensor["cursor"] is not None):
+            return None
+        return (now - host["last"]) / 1e9, (sensor["last"] - sensor["cursor"]) / 1e9
+
+    def memory_bytes(self) -> int:
+        """Memory of the browser's processes, bytes: their proportional set sizes summed (shared pages count once)."""
         total = 0
         for pid in _descendants(self.proc.pid) + [self.proc.pid]:
             try:
-                with open(f"/proc/{pid}/statm") as f:
-                    total += int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
-            except OSError:
+                with open(f"/proc/{pid}/smaps_rollup") as f:
+                    total += next(int(line.split()[1]) for line in f if line.startswith("Pss:")) * 1024
+            except (OSError, StopIteration):
                 pass
         return total
 

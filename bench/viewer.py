@@ -170,7 +170,13 @@ def main(argv=None) -> int:
             time.sleep(min(args.period, max(0.0, end - time.monotonic())))
             line = f"t {time.monotonic() - start:6.0f} s: viz RSS {rss_mb(viz):.0f} MB, CPU {cpu_s(viz):.0f} s"
             if browser is not None:
-                line += f", browser RSS {browser.renderer_rss_bytes() / 1e6:.0f} MB"
+                line += f", browser PSS {browser.memory_bytes() / 1e6:.0f} MB"
+                try:
+                    lag = browser.live_lag_s()
+                    line += ", browser: no data yet" if lag is None else \
+                        f", browser {lag[0]:.2f} s behind live (time cursor {lag[1]:.2f} s behind its data)"
+                except TimeoutError:
+                    line += ", browser: the page did not answer within 10 s"
             print(line, flush=True)
         return 0
     finally:

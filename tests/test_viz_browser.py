@@ -3,15 +3,12 @@ late on a 1 kHz pipeline, it shows data within 2 s of live within 20 s of starti
 once its WebAssembly is compiled and the app runs: that cost is the browser's, whatever the data).
 
 How live the view is comes from the viewer itself: its viewer-control state names, for the recording
-it shows, the last time loaded on each timeline and where its time cursor is (bench/cdp.py). host_time
-is the wall clock of acquisition, so now - its last loaded time is how far behind live the view is.
+it shows, the last time loaded on each timeline and where its time cursor is (bench/cdp.py).
 
-Opt-in (IMUBUS_BROWSER_TEST=1): on two cores shared by the 1 kHz pipeline, the viewer's software
-renderer keeps it from reaching the live edge (docs/viewing.md), so the test is run on purpose where a
-machine can draw it, not in every suite.
+Opened 30 s late, the viewer's server already holds its whole default history (10 s), so a later
+viewer gets no more to take in. The screenshot is kept in the test's tmp_path.
 """
 
-import os
 import select
 import subprocess
 import sys
@@ -25,15 +22,10 @@ from conftest import free_port, load_bench, stop_service
 cdp = load_bench("cdp")
 
 CHROMIUM = cdp.find_chromium()
-pytestmark = [
-    pytest.mark.skipif(CHROMIUM is None, reason="no Chromium (Debian: apt-get install chromium)"),
-    pytest.mark.skipif(os.environ.get("IMUBUS_BROWSER_TEST") != "1",
-                       reason="set IMUBUS_BROWSER_TEST=1 to run the browser test (it needs a machine that can "
-                              "draw the viewer beside a 1 kHz pipeline)"),
-]
+pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="no Chromium (Debian: apt-get install chromium)")
 pytest.importorskip("websockets")
 
-LATE_S = 20.0  # the viewer is opened this long after the pipeline started
+LATE_S = 30.0  # the viewer is opened this long after the pipeline started
 LOAD_S = 40.0  # compiling the viewer's WebAssembly (no cache in a fresh profile) may take this long
 WITHIN_S = 20.0  # once started, the viewer must be live this soon
 LIVE_S = 2.0
@@ -73,20 +65,17 @@ def test_a_late_browser_is_live_within_20_s(tmp_path):
         live = None
         while time.monotonic() - opened < WITHIN_S and live is None:
             try:
-                state = browser.eval(cdp.VIEWER_STATE_JS, timeout=max(0.5, WITHIN_S - (time.monotonic() - opened)))
+                lag = browser.live_lag_s(timeout=max(0.5, WITHIN_S - (time.monotonic() - opened)))
             except TimeoutError:  # the page is too busy to answer: not live yet
                 seen.append((round(time.monotonic() - opened, 1), "busy"))
                 continue
-            now = time.time_ns()
-            timelines = cdp.viewer_timelines(bytes(state or []))
-            host, sensor = timelines.get("host_time"), timelines.get("sensor_time")
-            if host and host["last"] and sensor and sensor["cursor"] is not None:
-                behind_s = (now - host["last"]) / 1e9
-                cursor_lag_s = (sensor["last"] - sensor["cursor"]) / 1e9  # the cursor follows the newest data
+            if lag is not None:
+                behind_s, cursor_lag_s = lag  # the cursor follows the newest data
                 seen.append((round(time.monotonic() - opened, 1), round(behind_s, 2), round(cursor_lag_s, 2)))
                 if behind_s < LIVE_S and cursor_lag_s < LIVE_S:
                     live = time.monotonic() - opened
             time.sleep(0.5)
+        print(f"live after {live} s; (s after opening, s behind live, cursor lag s): {seen}")
         try:
             browser.screenshot(shot)
             print(f"viewer screenshot: {shot}")
