@@ -41,7 +41,7 @@ def _viewer_url(proc, timeout):
     pytest.fail(f"no viewer address from imubus up (exit {proc.poll()})")
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(180)  # 30 s late, up to 40 s to load and 20 s to be live, 30 s to stop
 def test_a_late_browser_is_live_within_20_s(tmp_path):
     web, grpc = free_port(), free_port()
     up = subprocess.Popen([sys.executable, "-m", "imubus", "up", "--source", "sim", "--rate", "1000", "--viz", "web",
