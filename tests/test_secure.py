@@ -130,9 +130,9 @@ def test_a_monitor_looks_at_the_secured_bus_with_the_introspection_commands(depl
         ls = imubus("ls", "--device", DEVICE)
         assert ls.returncode == 0, ls.stderr
         return {line.split()[1]: line.split()[2] for line in ls.stdout.splitlines()[1:]}
-    # The first test of the deployment: its pipeline may still be starting.
-    wait_until(lambda: states() == {"acquire": "running", "calibrate": "running", "fuse": "running"}, 60,
-               interval=0.5, what="ls listing the pipeline running")
+    # The first test of the deployment: its pipeline may still be starting. up, the supervisor, is listed too.
+    wait_until(lambda: states() == {"acquire": "running", "calibrate": "running", "fuse": "running", "up": "running"},
+               60, interval=0.5, what="ls listing the pipeline running")
     check = imubus("check", f"imu/{DEVICE}/**", "--seconds", "2")
     assert check.returncode == 0 and len(check.stdout.splitlines()) == 4, check.stdout + check.stderr
     echo = imubus("echo", keys.attitude(DEVICE, "*"), "--count", "5", "--json")

@@ -261,13 +261,15 @@ class Supervisor:
         self.status_key = status_key
         self.started = time.monotonic()
         self._pub = bus.session.declare_publisher(keys.status(args.device, "up"))
+        # Like every service that reports a status: without its token, `imubus ls` calls up's reports untrusted.
+        self._token = bus.session.liveliness().declare_token(keys.alive(args.device, "up"))
         self._next_report = 0.0
         self.finished = ""  # why the run is over though nothing failed (a replay reached its end)
 
-    def _report(self, now: float) -> None:
+    def _report(self, now: float, state: str = "running") -> None:
         """up's own status report: each child's state and restarts (signed like its children's)."""
         self._next_report = now + 1.0
-        report = {"service": "up", "device": self.args.device, "pid": os.getpid(), "state": "running",
+        report = {"service": "up", "device": self.args.device, "pid": os.getpid(), "state": state,
                   "uptime_s": round(now - self.started, 3), "time_ns": time.time_ns(),
                   "counters": {f"restarts_{c.name}": c.total_restarts for c in self.children},
                   "rates_hz": {}, "detail": {"services": {c.name: c.report() for c in self.children},
@@ -308,6 +310,9 @@ class Supervisor:
         return [c.name for c in self.children if c.name in SERVICES and not self.monitor.is_alive(c.name)]
 
     def close(self) -> None:
+        """The last report (stopped), then the token and publisher withdrawn: a clean end, not a crash."""
+        self._report(time.monotonic(), "stopped")
+        self._token.undeclare()
         self._pub.undeclare()
 
 
