@@ -105,6 +105,7 @@ def test_a_registered_filter_is_everywhere(registered):
 def test_the_registry_wide_checks_hold_for_it(registered):
     import test_fuse_conformance as conformance
     import test_fuse_invariants as invariants
+    import test_fuse_records as live
 
     name = Leaky.name
     invariants.test_hostile_input_is_counted_and_never_breaks_the_output(name)
@@ -115,3 +116,5 @@ def test_the_registry_wide_checks_hold_for_it(registered):
     conformance.test_a_saved_state_continues_exactly(name)
     for case in conformance._grid_for(name):
         conformance.test_run_batch_equals_update_at_the_parameters_bounds(name, case)
+    for kind in ("clean", "faults", "restarts"):  # the live service's path, though it declares no _records
+        live.test_fuse_equals_run_and_records_message_by_message(name, kind)

@@ -99,15 +99,14 @@ class Runner:
 
     def _fuse(self, src: np.ndarray, out: np.ndarray) -> None:
         """fuse() over records of one calibration: the filter's fuse_records, or _segment() and records()."""
-        if self._t_last is None and src["flags"][0] & GYRO_Z_ABSENT:
-            self._without_z_gyro()
-        fuse_records = getattr(self.filter, "fuse_records", None)
-        if fuse_records is None:
+        if getattr(self.filter, "fuse_records", None) is None:
             r = self._segment(src["t_sensor_ns"], src["gyro"], src["acc"], src["flags"])
             _fill(r.up, r.q, r.bias, r.flags, src, out)
             return
+        if self._t_last is None and src["flags"][0] & GYRO_Z_ABSENT:
+            self._without_z_gyro()  # as _segment() does
         t_last = src["t_sensor_ns"][0] if self._t_last is None else self._t_last
-        last, t = fuse_records(src, out, t_last)
+        last, t = self.filter.fuse_records(src, out, t_last)
         if last >= 0:
             self._t_last = t
 

@@ -285,8 +285,8 @@ def as_dict(record) -> dict:
 class KernelFilter(Filter):
     """A filter whose state is a typed record moved by compiled code, through the driver's loop.
 
-    Subclasses set STATE (state_dtype(...)), _loop and _records (their cached wrappers of loop and
-    records, see the module docstring) and has_bias, and may override fresh() (the state of a new
+    Subclasses set STATE (state_dtype(...)), _loop and optionally _records (their cached wrappers of
+    loop and records, see the module docstring) and has_bias, and may override fresh() (the state of a new
     filter; zeros by default) and pack() (the parameters record; by default one SI field per
     parameter). The outputs of a fresh state must be up (0, 0, 1) and the identity quaternion.
     """
@@ -301,6 +301,8 @@ class KernelFilter(Filter):
         if names[0] != "initialised" or any(cls.STATE[n].base != np.float64 for n in names):
             raise TypeError(f"{cls.__name__}.STATE must come from driver.state_dtype (initialised first, "
                             "all float64)")
+        if cls._records is None:
+            cls.fuse_records = None  # no records wrapper: the Runner fuses through run_samples() instead
 
     def reset(self) -> None:
         super().reset()
