@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from imubus_calibrate.bias import DEG, BiasParams, BiasTracker
+from imubus_contract import messages
 
 G = 9.80665
 RATE_HZ = 100.0
@@ -82,6 +83,22 @@ def test_at_1_khz_it_converges_as_at_100_hz_whatever_the_batching():
     np.testing.assert_array_equal(out_a, out_b)
     assert np.all(history[:40] == 0.0)  # rest_s + confirm_s, as at 100 Hz
     assert np.abs(np.array(a.bias_dps) - [0.5, -0.3, 0.2]).max() < 0.05 and a.state == "tracking"
+
+
+@pytest.mark.parametrize("batch", [1, 7])
+def test_records_corrected_in_place_match_update(batch):
+    # The live path: CALIBRATED records in ns, corrected in place, through window assessments and buffer growth.
+    t, gyro, acc = samples(12.0, bias_dps=(0.5, -0.3, 0.2), rate_hz=1000.0)
+    records = messages.empty(messages.Kind.CALIBRATED, len(t))
+    records["t_sensor_ns"] = np.round(t * 1e9).astype(np.int64)
+    records["gyro"], records["acc"] = gyro, acc
+    a, b = BiasTracker(), BiasTracker()
+    expected, _ = feed(a, records["t_sensor_ns"], records["gyro"], records["acc"], batch=batch)
+    for k in range(0, len(t), batch):
+        b.correct(records[k:k + batch])
+    np.testing.assert_array_equal(records["gyro"], expected)
+    assert not np.array_equal(expected, gyro)
+    assert a.bias_dps == b.bias_dps and a.updates == b.updates > 0
 
 
 @pytest.mark.parametrize("axis", [0, 1])

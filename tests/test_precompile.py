@@ -15,16 +15,17 @@ START = textwrap.dedent("""
     from imubus_calibrate.profiles import load_profile
     from imubus_calibrate.service import LiveCalibration
     from imubus_calibrate.stillness import StillLimits
-    from imubus_contract import messages
+    from imubus_contract import codec, messages
     from imubus_fuse import attitude, filters
     from imubus_fuse.service import warm
 
-    svc = SimpleNamespace(log=logging.getLogger("test"), detail=None, count=lambda *a: None, drop=lambda *a: None)
+    svc = SimpleNamespace(log=logging.getLogger("test"), detail=None, count=lambda *a: None, drop=lambda *a: None,
+                          count_seen=lambda *a: None)
     with event.install_recorder("numba:compile") as compiled:
         cal = LiveCalibration(svc, load_profile("acc_gyro"), StillLimits(), measure=False)
         raw = messages.empty(messages.Kind.RAW, 10)
         raw["t_sensor_ns"] = np.arange(1, 11) * 1_000_000
-        out = cal.process(raw)
+        _, out = cal.process(codec.view(codec.encode(messages.Kind.RAW, raw))[1])  # as a payload's records
         for name in filters.names():
             if not filters.get(name).offline_only:
                 f = filters.create(name)

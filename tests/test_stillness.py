@@ -135,7 +135,7 @@ def test_the_bias_tracker_does_not_learn_a_steady_rotation():
 
 def test_the_live_service_refuses_a_steady_rotation(tmp_path):
     svc = SimpleNamespace(log=logging.getLogger("test_stillness"), device="still0", detail=None,
-                          count=lambda *a, **k: None, drop=lambda *a, **k: None)
+                          count=lambda *a, **k: None, drop=lambda *a, **k: None, count_seen=lambda *a: None)
     live = LiveCalibration(svc, P, StillLimits(), save_dir=tmp_path)
     t, counts = steady_then_rest()
     live.process(raw_batch(t, counts))

@@ -46,6 +46,17 @@ def encode(kind: Kind, records: np.ndarray) -> bytes:
     return _HEAD.pack(MAGIC, VERSION, kind, dtype.itemsize, len(records)) + records.tobytes()
 
 
+def new_payload(kind: Kind, n: int) -> tuple[bytearray, np.ndarray]:
+    """A payload of n zeroed records of a kind, and a writable view of its records: filled in place, it is
+    sent as it is (a stage at a sample per message pays for every copy and every call)."""
+    kind, dtype, most = _LAYOUT[kind] if kind in _LAYOUT else _LAYOUT[Kind(kind)]
+    if n > most:
+        raise ValueError(f"{n} {kind.name} records do not fit one payload (at most {most})")
+    payload = bytearray(HEADER_SIZE + n * dtype.itemsize)
+    _HEAD.pack_into(payload, 0, MAGIC, VERSION, kind, dtype.itemsize, n)
+    return payload, np.frombuffer(payload, dtype=dtype, offset=HEADER_SIZE)
+
+
 def encode_split(kind: Kind, records: np.ndarray) -> list[bytes]:
     """Encode a batch of any size as as few payloads as the limits allow."""
     # Looked up directly: max_records' Kind(kind) costs as much as encoding one record.
@@ -87,6 +98,13 @@ def decode(payload: bytes | bytearray | memoryview, expected: Kind | None = None
     # A copy of the bytes (not of the records: see messages.copy), so the records outlive the Zenoh buffer
     # and are writable.
     return kind, np.frombuffer(bytearray(buf[HEADER_SIZE:]), dtype=dtype)
+
+
+def view(payload: bytes, expected: Kind | None = None) -> tuple[Kind, np.ndarray]:
+    """decode() without the copy: the records are a read-only view of payload."""
+    buf = memoryview(payload).cast("B")
+    kind, dtype, count = _check(buf, expected)
+    return kind, np.frombuffer(payload, dtype=dtype, offset=HEADER_SIZE)
 
 
 def decode_many(payloads: list, expected: Kind) -> tuple[np.ndarray, list[str]]:

@@ -76,8 +76,7 @@ class BiasTracker:
         self.reset(bias_rad_s)
         # Load (or compile) the kernel now for the arrays it is given: seconds, and a CALIBRATED batch's fields.
         self.update(np.empty(0), np.empty((0, 3)), np.empty((0, 3)))
-        live = messages.empty(messages.Kind.CALIBRATED, 0)
-        self.update(live["t_sensor_ns"], live["gyro"], live["acc"])
+        self.correct(messages.empty(messages.Kind.CALIBRATED, 0))
 
     def reset(self, bias_rad_s=None) -> None:
         """Start again from bias_rad_s (default zero), not at rest; also lifts a clamp."""
@@ -146,6 +145,16 @@ class BiasTracker:
         if not len(t) == len(gyro) == len(acc):
             raise ValueError(f"bias tracking: {len(t)} times, {len(gyro)} gyro and {len(acc)} acc samples")
         corrected = np.empty((len(t), 3))
+        self._track(t, unit, gyro, acc, corrected)
+        return corrected
+
+    def correct(self, records: np.ndarray) -> None:
+        """update() on CALIBRATED records, their gyro corrected in place: the live path, without copies."""
+        gyro = records["gyro"]
+        self._track(records["t_sensor_ns"], 1e9, gyro, records["acc"], gyro)
+
+    def _track(self, t, unit, gyro, acc, corrected) -> None:
+        """The kernel over a batch, with what Python does when it stops (assess the window, grow a buffer)."""
         i, why = kernel.track(self._state, self._params, self._win, self._pending, t, unit, gyro, acc, corrected, 0)
         while why != kernel.DONE:
             s = self._state[0]
@@ -159,4 +168,3 @@ class BiasTracker:
                 self._pending = np.concatenate([self._pending, np.empty_like(self._pending)])
             i, why = kernel.track(self._state, self._params, self._win, self._pending, t, unit, gyro, acc, corrected,
                                   i)
-        return corrected

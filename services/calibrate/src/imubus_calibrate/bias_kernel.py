@@ -2,7 +2,7 @@
 (most of calibrate's time at 8 kHz), here it costs about 1.
 
 track() runs bias.BiasTracker's rules over a batch and stops where Python has to act: when the rest
-window is due to be assessed (stillness.assess, numpy, a tenth of a window apart) or when a buffer
+window is due to be assessed (stillness.assess, a tenth of a window apart) or when a buffer
 needs more room. The state is a STATE record; a reason is kept as a code and a figure, and bias.py
 turns it into words only when asked.
 """
@@ -36,6 +36,7 @@ STATE = np.dtype([
     ("w0", "<i8"), ("w1", "<i8"),  # the window's rows in its buffer: [w0, w1)
     ("p0", "<i8"), ("p1", "<i8"),  # the increments waiting for confirm_s more rest: [p0, p1)
     ("pushed", "<i8"),  # the sample track() resumes at is in the window already
+    ("resumed_gyro", "<f8", 3),  # ...and its gyro reading, rad/s
     ("state", "<i8"), ("updates", "<i8"),
     ("reason", "<i8"), ("reason_axis", "<i8"), ("reason_value", "<f8"),  # the value: a step (s) or a rate (rad/s)
 ])
@@ -142,23 +143,28 @@ def track(state, params, win, pend, t, t_unit, gyro, acc, corrected, start):
     """Samples start.. of t (n,) in units of 1/t_unit s (1.0: s; 1e9: ns), gyro (n, 3) rad/s, acc (n, 3) m/s²;
     corrected (n, 3) gets each gyro less the bias it had.
 
-    Returns (i, DONE) at the end, or (i, why) where Python must act before sample i goes on.
+    corrected may be gyro itself. Returns (i, DONE) at the end, or (i, why) where Python must act before
+    sample i goes on.
     """
     s, p = state[0], params[0]
+    g = np.empty(3)  # sample i's gyro, read before corrected[i] is written
     for i in range(start, t.shape[0]):
         ti = t[i] / t_unit  # as numpy divides an array of ns by 1e9
         if s.pushed:
             s.pushed = 0  # resumed after the assessment: the rest of this sample's step
+            g[:] = s.resumed_gyro  # corrected[i] (maybe gyro[i] itself) is written already
         else:
+            for k in range(3):
+                g[k] = gyro[i, k]
             if not _room(win, s.w0, s.w1):
                 return i, GROW_WINDOW
             if not _room(pend, s.p0, s.p1):
                 return i, GROW_PENDING
             for k in range(3):
-                corrected[i, k] = gyro[i, k] - s.bias[k]
+                corrected[i, k] = g[k] - s.bias[k]
             finite = math.isfinite(ti)
             for k in range(3):
-                finite = finite and math.isfinite(gyro[i, k]) and math.isfinite(acc[i, k])
+                finite = finite and math.isfinite(g[k]) and math.isfinite(acc[i, k])
             if not finite:
                 _restart(s, NON_FINITE, math.nan)
                 continue
@@ -168,19 +174,20 @@ def track(state, params, win, pend, t, t_unit, gyro, acc, corrected, start):
             if first or not 0.0 < dt <= p.max_dt_s:
                 _restart(s, START if first else TIME_STEP, ti)
                 s.reason_value = dt
-                _push(s, p, win, ti, acc[i], gyro[i])  # the first sample of the next window
+                _push(s, p, win, ti, acc[i], g)  # the first sample of the next window
                 for k in range(3):
-                    s.lp_gyro[k] = gyro[i, k]
+                    s.lp_gyro[k] = g[k]
                 continue
             s.dt = dt
-            if _push(s, p, win, ti, acc[i], gyro[i]):
+            if _push(s, p, win, ti, acc[i], g):
                 s.pushed = 1
+                s.resumed_gyro[:] = g
                 return i, ASSESS
         dt = s.dt
         alpha = dt / (p.smoothing_s + dt)
         rotating = False
         for k in range(3):
-            s.lp_gyro[k] += alpha * (gyro[i, k] - s.lp_gyro[k])
+            s.lp_gyro[k] += alpha * (g[k] - s.lp_gyro[k])
         for k in range(3):
             if p.axes[k] and not abs(s.lp_gyro[k] - s.bias[k]) < p.threshold:
                 _not_at_rest(s, GYRO, ti)
@@ -210,7 +217,7 @@ def track(state, params, win, pend, t, t_unit, gyro, acc, corrected, start):
         row = s.p1
         pend[row, 0] = ti
         for k in range(3):
-            pend[row, 1 + k] = gain * (gyro[i, k] - s.bias[k]) if p.axes[k] else 0.0
+            pend[row, 1 + k] = gain * (g[k] - s.bias[k]) if p.axes[k] else 0.0
         s.p1 = row + 1
         # An increment is applied once confirm_s more rest has followed it.
         while s.p0 < s.p1 and ti - pend[s.p0, 0] >= p.confirm_s:

@@ -9,7 +9,7 @@ from imubus_contract import messages
 from imubus_contract.units import DEG, STANDARD_GRAVITY
 
 from .calibration import Calibration
-from .kernel import calibrate_rows
+from .kernel import MAX_CHANNELS, PARAMS, calibrate_rows
 from .profiles import AXES, Profile
 
 
@@ -47,10 +47,8 @@ class Conversion:
         # Saturation: a reading beyond the range, or a count at an end stop, flags its sensor.
         inf = np.inf
         self._limit = np.array([p.range_g or inf] * 3 + [p.range_dps or inf] * n_gyro)
-        self._sensor_flag = np.array([messages.ACC_SATURATED] * 3 + [messages.GYRO_SATURATED] * n_gyro,
-                                     dtype=np.uint32)
+        self._sensor_flag = np.array([messages.ACC_SATURATED] * 3 + [messages.GYRO_SATURATED] * n_gyro)
         self._stops = np.array(p.end_stops if p.end_stops is not None else (-np.inf, np.inf), dtype=float)
-        self._channel_index = np.array(self._channels, dtype=np.int64)
         # Readings -> sensor-frame SI (acc m/s², gyro rad/s): si = reading @ to_si + si_offset, with
         # the calibration's accel correction matrix @ (r - offset) folded in.
         accel = calibration.accel if calibration is not None else None
@@ -68,11 +66,10 @@ class Conversion:
             self._to_si[3 + i, 3 + axis] = (1.0 if a[0] == "+" else -1.0) * DEG
         self.has_z = 2 in self._axis
         self._gyro_axes = np.array([1.0, 1.0, 1.0 if self.has_z else 0.0])  # a bias on an absent axis is not applied
-        # The kernel's per-call arguments that do not change, made once.
+        # The kernel's constants, one record made once, and its per-call arguments that do not change.
+        self._params = _params(self)
         self._z_absent = 0 if self.has_z else messages.GYRO_Z_ABSENT
-        self._add_flags: dict[int, np.uint32] = {}  # z_absent | extra_flags, per extra_flags
         self._no_bias = np.zeros(3)
-        self._bus_id = np.uint32(self.calibration_id)
 
     @property
     def calibration_id(self) -> int:
@@ -149,21 +146,37 @@ class Conversion:
     def calibrate(self, raw: np.ndarray, bias_rad_s=None, extra_flags: int = 0,
                   calibration_id: int | None = None) -> tuple[np.ndarray, int]:
         """calibrate_batch(), and how many of its samples are not finite."""
-        # One layout (contiguous, writable, the RAW dtype), as decoded payloads are: the kernel is
-        # then compiled (and loaded) for that one only. Checked by identity first: a live service
-        # converts one sample a message, and np.require's dtype comparison costs more than that.
-        if raw.dtype is not messages.RAW or not raw.flags.c_contiguous or not raw.flags.writeable:
-            raw = np.require(raw, dtype=messages.RAW, requirements=["C", "W"])
-        bias = self._no_bias if bias_rad_s is None else np.asarray(bias_rad_s, dtype=float) * self._gyro_axes
-        flags = self._add_flags.get(extra_flags)
-        if flags is None:
-            flags = self._add_flags[extra_flags] = np.uint32(self._z_absent | extra_flags)
+        # One layout (contiguous, read-only, the RAW dtype), as a live payload's records are: the kernel is
+        # compiled (and loaded) for that one only.
+        raw = np.require(raw, dtype=messages.RAW, requirements=["C"]).view()
+        raw.flags.writeable = False
         out = messages.empty(messages.Kind.CALIBRATED, len(raw))
-        non_finite = calibrate_rows(
-            raw, self._channel_index, self._vref, self._full_scale, self._zero, self._per_unit, self._invert,
-            self._limit, self._stops, self._sensor_flag, self._to_si, self._si_offset, flags, bias,
-            self._bus_id if calibration_id is None else np.uint32(calibration_id), out)
-        return out, non_finite
+        bias = None if bias_rad_s is None else np.asarray(bias_rad_s, dtype=float) * self._gyro_axes
+        params = self._params
+        if calibration_id is not None:
+            params = params.copy()
+            params["calibration_id"] = calibration_id
+        return out, calibrate_rows(params, self._z_absent | extra_flags, self._no_bias if bias is None else bias,
+                                   raw, out)
+
+    def fill(self, raw: np.ndarray, out: np.ndarray, extra_flags: int = 0) -> int:
+        """calibrate() of the read-only RAW records of a payload (codec.view) into CALIBRATED records out, in
+        place: the live path; how many samples are not finite."""
+        return calibrate_rows(self._params, self._z_absent | extra_flags, self._no_bias, raw, out)
+
+
+def _params(c: Conversion) -> np.ndarray:
+    """The kernel's PARAMS record of conversion c."""
+    m = len(c._channels)
+    if m > MAX_CHANNELS:
+        raise ValueError(f"profile {c.profile.name}: {m} channels, a RAW record holds {MAX_CHANNELS}")
+    p = np.zeros(1, dtype=PARAMS)
+    p["m"], p["vref"], p["full_scale"], p["calibration_id"] = m, c._vref, c._full_scale, c.calibration_id
+    p["channels"][0, :m] = c._channels
+    for name in ("zero", "per_unit", "invert", "limit", "sensor_flag", "to_si"):
+        p[name][0, :m] = getattr(c, "_" + name)
+    p["stops"], p["si_offset"] = c._stops, c._si_offset
+    return p
 
 
 def finite_rows(calibrated: np.ndarray) -> np.ndarray:

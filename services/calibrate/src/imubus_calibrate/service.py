@@ -15,7 +15,7 @@ from .bias import BiasParams, BiasTracker
 from .calibration import Calibration, default_dir, default_path
 from .convert import Conversion, finite_rows
 from .profiles import Profile
-from .stillness import StillLimits
+from .stillness import StillLimits, assess
 from .zero_rate import TIMEOUT_S, Verdict, ZeroRateMeter, channel_labels
 
 
@@ -63,6 +63,7 @@ class LiveCalibration:
         self.tracker = (BiasTracker(axes=(True, True, self.conversion.has_z), params=bias, limits=still)
                         if bias is not None else None)
         self._bias_state = None
+        self.seqs = SeqWatch()  # the input's seq
         self._lock = threading.Lock()
         log = svc.log
         if calibration is not None:
@@ -79,27 +80,34 @@ class LiveCalibration:
         if self.tracker is None:
             log.info("bias tracking off")
         svc.detail = self.detail  # built when a status is published
-        # The compiled conversion is loaded (or, without numba's cache, compiled) now, not on the first sample.
+        # The compiled conversion and rest test are loaded (or, without numba's cache, compiled) now, not in the
+        # stream.
         self.conversion.calibrate_batch(messages.empty(messages.Kind.RAW, 1))
+        assess(np.arange(2.0), np.ones((2, 3)), np.zeros((2, 2)), still)
 
     # -- the stream ---------------------------------------------------------------------------------
-    def process(self, raw: np.ndarray) -> np.ndarray:
-        """A decoded RAW batch -> the CALIBRATED batch to publish (non-finite samples dropped)."""
+    def process(self, raw: np.ndarray) -> tuple[bytearray, np.ndarray]:
+        """A RAW batch (a payload's read-only records will do) -> the CALIBRATED payload to publish and a view
+        of its records (non-finite samples dropped); GAP and RESTART flag what the input's seq showed."""
         with self._lock:
             if self.zero_rate_state == "measuring":
                 self._measure(raw)
             extra = 0 if self._zero_measured() else messages.ZERO_RATE_UNCALIBRATED
-            out, non_finite = self.conversion.calibrate(raw, extra_flags=extra)
+            payload, out = codec.new_payload(messages.Kind.CALIBRATED, len(raw))
+            non_finite = self.conversion.fill(raw, out, extra_flags=extra)
+            self.svc.count_seen(self.seqs.follow(out))  # the flags come with the records: flagged in out
             if non_finite:
                 self.svc.drop("non_finite", f"{non_finite} sample(s) with non-finite values", non_finite)
-                out = out[finite_rows(out)]
+                kept = out[finite_rows(out)]
+                payload, out = codec.new_payload(messages.Kind.CALIBRATED, len(kept))
+                out[:] = kept
             if self.tracker is not None and len(out):
                 if self.zero_rate_state == "measuring":
                     out["gyro"] -= self.tracker.bias  # held while the zero rate is measured
                 else:
-                    out["gyro"] = self.tracker.update(out["t_sensor_ns"], out["gyro"], out["acc"])
+                    self.tracker.correct(out)
                     self._log_bias_state()
-        return out
+        return payload, out
 
     # -- zero rate ----------------------------------------------------------------------------------
     def request_zero_rate(self, start: bool = True) -> dict:
@@ -268,7 +276,6 @@ def run(args: argparse.Namespace, profile: Profile, still: StillLimits, calibrat
                                             congestion_control=zenoh.CongestionControl.BLOCK)
         cal_key, zero_key = keys.calibration(svc.device), keys.calibration_zero_rate(svc.device)
 
-        seqs = SeqWatch()
         started = closed = False
         busy = threading.Lock()  # held while a sample is handled: shutdown waits for it
 
@@ -280,19 +287,18 @@ def run(args: argparse.Namespace, profile: Profile, still: StillLimits, calibrat
         def handle(sample: zenoh.Sample) -> None:
             nonlocal started
             try:
-                _, raw = codec.decode(codec.payload_of(sample), expected=messages.Kind.RAW)
+                _, raw = codec.view(codec.payload_of(sample), expected=messages.Kind.RAW)
             except codec.CodecError as e:
                 svc.drop("decode", str(e))
                 return
             try:
                 svc.count("samples_in", len(raw))
-                svc.count_seen(seqs.follow(raw))
-                out = cal.process(raw)
+                payload, out = cal.process(raw)
                 if len(out):
                     if not started:
-                        out["flags"][0] |= messages.RESTART  # this stream begins here
+                        out["flags"][0] |= messages.RESTART  # this stream begins here (out is a view of payload)
                         started = True
-                    pub.put(codec.encode(messages.Kind.CALIBRATED, out))
+                    pub.put(payload)
                     svc.count("samples_out", len(out))
                     svc.observe_latency(out["t_host_ns"])
             except Exception as e:  # keep serving; the failure is counted and logged

@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .stillness_kernel import window_figures
+
 _EPS = 1e-9  # relative slack so that a window of exactly window_s counts as full
 _MOTION_OF = (("gyro", "rotating"), ("acc", "shaking"), ("turn", "rotating"), ("norm", "accelerating"))
 
@@ -102,16 +104,15 @@ class Window:
 
 def assess(t, acc_g, gyro_dps, limits: StillLimits, names=None) -> Window:
     """One window's rest test (t s (n,), acc g (n, 3), gyro deg/s (n, k)); names label the gyro channels."""
-    t = np.asarray(t, dtype=float)
-    acc_g, gyro_dps = np.asarray(acc_g, dtype=float), np.asarray(gyro_dps, dtype=float)
+    # Contiguous float64 arrays: the one layout the figures are compiled for (a copy of a few kB at most).
+    t = np.ascontiguousarray(t, dtype=float)
+    acc_g, gyro_dps = np.ascontiguousarray(acc_g, dtype=float), np.ascontiguousarray(gyro_dps, dtype=float)
+    if not len(t) or acc_g.shape != (len(t), 3) or gyro_dps.ndim != 2 or len(gyro_dps) != len(t):
+        raise ValueError(f"a rest test needs n > 0 times, (n, 3) acc and (n, k) gyro readings, got {t.shape}, "
+                         f"{acc_g.shape} and {gyro_dps.shape}")
     names = names or [str(i) for i in range(gyro_dps.shape[1])]
-    gyro_std = gyro_dps.std(axis=0)
-    slope, residual = _trend(t, acc_g)
-    acc_std = residual.std(axis=0)
-    norms = np.linalg.norm(acc_g, axis=1)
-    n = len(t)
-    duration = float(t[-1] - t[0]) * n / max(n - 1, 1)
-    turn = _turn_deg(slope, acc_g.mean(axis=0), duration)
+    gyro_std, acc_std = np.empty(gyro_dps.shape[1]), np.empty(3)
+    norm_min, norm_max, turn, duration = window_figures(t, acc_g, gyro_dps, gyro_std, acc_std)
     failed = []  # (reason, test)
     failed += [(f"gyro {name} std {s:.3g} deg/s > {limits.gyro_std_dps:g}", "gyro")
                for name, s in zip(names, gyro_std) if not s < limits.gyro_std_dps]
@@ -120,7 +121,7 @@ def assess(t, acc_g, gyro_dps, limits: StillLimits, names=None) -> Window:
                        "turn"))
     failed += [(f"acc {axis} std {s:.3g} g > {limits.acc_std_g:g}", "acc")
                for axis, s in zip("xyz", acc_std) if not s < limits.acc_std_g]
-    worst = max((float(norms.min()), float(norms.max())), key=lambda g: abs(g - 1))
+    worst = max((norm_min, norm_max), key=lambda g: abs(g - 1))
     if not abs(worst - 1) <= limits.acc_norm_tol_g:
         failed.append((f"|acc| {worst:.3f} g outside 1 ± {limits.acc_norm_tol_g:g} g", "norm"))
     # The first failed test in this order names the motion: a rotation the gyro shows spreads the
@@ -128,25 +129,8 @@ def assess(t, acc_g, gyro_dps, limits: StillLimits, names=None) -> Window:
     tests = {test for _, test in failed}
     motion = next((m for test, m in _MOTION_OF if test in tests), "")
     return Window(t=t, acc_g=acc_g, gyro_dps=gyro_dps, gyro_std_dps=tuple(float(s) for s in gyro_std),
-                  acc_std_g=tuple(float(s) for s in acc_std), acc_norm_g=(float(norms.min()), float(norms.max())),
+                  acc_std_g=tuple(float(s) for s in acc_std), acc_norm_g=(norm_min, norm_max),
                   turn_deg=turn, reasons=tuple(r for r, _ in failed), motion=motion)
-
-
-def _trend(t: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares slope of each column of x against t (per s), and what is left about that line."""
-    tc = t - t.mean()
-    xc = x - x.mean(axis=0)
-    stt = float(tc @ tc)
-    slope = (tc @ xc) / stt if stt > 0 else np.zeros(x.shape[1])
-    return slope, xc - np.outer(tc, slope)
-
-
-def _turn_deg(slope_g_per_s: np.ndarray, mean_g: np.ndarray, duration_s: float) -> float:
-    """Turn of the acc direction over duration_s, deg: the slope across the mean direction, over |mean|."""
-    norm = max(float(np.linalg.norm(mean_g)), 1e-12)
-    up = mean_g / norm
-    across = slope_g_per_s - (slope_g_per_s @ up) * up  # along the mean it is a change of |acc|, not a turn
-    return float(np.degrees(np.linalg.norm(across) / norm * duration_s))
 
 
 def covers(t_first, t_last, n, window_s: float):
