@@ -59,14 +59,16 @@ class Runner:
         parts = [self._segment(t[a:b], gyro[a:b], acc[a:b], flags[a:b]) for a, b in self._split(starts, n)]
         return Result(*(np.concatenate([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(Result)))
 
-    def fuse(self, batch: np.ndarray) -> np.ndarray:
-        """run() on CALIBRATED records, as the live service gets them: their ATTITUDE records (records()'s).
+    def fuse(self, batch: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """run() on CALIBRATED records, as the live service gets them: their ATTITUDE records (records()'s),
+        filled into out (as many ATTITUDE records: a payload's, codec.new_payload) if given.
 
         A compiled filter takes the records and fills the ATTITUDE records in one call: at one sample
         a message, the calls from Python cost more than the filter's arithmetic.
         """
         n = len(batch)
-        out = messages.empty(messages.Kind.ATTITUDE, n)
+        if out is None:
+            out = messages.empty(messages.Kind.ATTITUDE, n)
         if not n:
             return out
         starts = self._starts(batch["flags"], batch["calibration_id"])

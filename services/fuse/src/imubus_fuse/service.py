@@ -121,9 +121,8 @@ class Pipeline:
             self.thread.start()
 
     def offer(self, handoff: Handoff) -> None:
-        """Fuse a batch now (no queue), or queue it for the worker (from the subscriber's thread; never blocks
-        on the filter then)."""
-        if self.queue is None or self.state != "running":
+        """Queue a batch for the worker (from the subscriber's thread; never blocks on the filter)."""
+        if self.state != "running":
             self._run([handoff])
             return
         dropped = self.queue.put(handoff)
@@ -162,19 +161,35 @@ class Pipeline:
             for h in handoffs:
                 h.done()
 
-    def _process(self, batch, batches: int = 1) -> None:
+    def fuse(self, batch) -> None:
+        """Fuse a batch now, in the caller's thread, and count it (the one algorithm of a service)."""
         try:
-            records = self.runner.fuse(batch)
-        except Exception as e:  # the algorithm's own fault: it must not take the service down
-            self._failed(batch, e)
-            return
-        if self._gap:
-            records["flags"][0] |= GAP
-            self._gap = False
-        if not self.batches:
-            records["flags"][0] |= RESTART  # this stream begins here
-        for payload in codec.encode_split(Kind.ATTITUDE, records):
-            self.publisher.put(payload)
+            if self.state == "running":
+                self._process(batch)
+            else:
+                self.svc.drop(f"{self.name}_disabled", f"{self.name} is disabled: {self.last_error}", len(batch))
+        finally:
+            self.svc.count("samples", len(batch))
+            self.svc.count("batches")
+
+    def _process(self, batch, batches: int = 1) -> None:
+        first = not self.batches
+        most = codec.max_records(Kind.ATTITUDE)
+        for a in range(0, len(batch), most):  # one payload, unless a worker merged more than one holds
+            part = batch[a:a + most] if len(batch) > most else batch
+            payload, records = codec.new_payload(Kind.ATTITUDE, len(part))
+            try:
+                self.runner.fuse(part, records)
+            except Exception as e:  # the algorithm's own fault: it must not take the service down
+                self._failed(batch[a:], e)
+                return
+            if self._gap:
+                records["flags"][0] |= GAP
+                self._gap = False
+            if first:
+                records["flags"][0] |= RESTART  # this stream begins here
+                first = False
+            self.publisher.put(payload)  # records is a view of it
         self.svc.observe_latency(batch["t_host_ns"])
         self.samples += len(batch)
         self.batches += batches
@@ -246,6 +261,7 @@ def serve(args, filters: list[Filter]) -> int:
         pipelines = [Pipeline(svc, f, queued, max_failures) for f in filters]
         svc.detail = lambda: {"algorithm": ",".join(p.name for p in pipelines),
                               "algorithms": {p.name: p.status() for p in pipelines}}
+        alone = pipelines[0] if queued is None else None  # fused in the subscriber's thread, without a hand-off
         closed = False
         busy = threading.Lock()  # held while a sample is handled: shutdown waits for it
         seqs = SeqWatch()
@@ -263,6 +279,9 @@ def serve(args, filters: list[Filter]) -> int:
                     svc.count("empty_batches")
                     return
                 svc.count_seen(seqs.follow(batch))
+                if alone is not None:
+                    alone.fuse(batch)
+                    return
                 handoff = Handoff(svc, batch, len(pipelines))
                 for p in pipelines:
                     p.offer(handoff)
