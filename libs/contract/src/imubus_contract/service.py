@@ -23,6 +23,9 @@ DEFAULT_DEVICE = "imu0"
 STATUS_KEY_ENV = "IMUBUS_STATUS_KEY"  # hex; a supervisor's secret that its children sign their status with
 _LOG_EVERY_S = 5.0  # repeated errors of one reason are logged at most this often
 _LATENCY_BATCHES = 4096  # the latency figures of a status cover at most this many latest batches
+# How long a thread holding the GIL keeps it from a thread that waits for it, s: the stream's thread,
+# woken for a sample, waited up to Python's default 5 ms while the status thread built a report.
+SWITCH_INTERVAL_S = 0.0005
 
 
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -147,6 +150,7 @@ class Service:
     # -- lifetime -------------------------------------------------------------------------------
     def __enter__(self) -> "Service":
         stopping.set_on_stop(self.stop_event)  # set at once if asked to stop while still starting
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
         try:
             self.session = session.open_session(self.args)
         except (zenoh.ZError, ValueError) as e:
@@ -233,7 +237,13 @@ class Service:
             "uptime_s": round(time.monotonic() - self._started, 3), "time_ns": time.time_ns(),
             "counters": counters, "rates_hz": rates, "detail": detail,
         }
-        lat = np.concatenate([arrived - np.asarray(t, dtype=np.int64) for arrived, t in batches] or [[]]) / 1e6
+        # One numpy call over all batches, not one per batch: this thread holds the GIL meanwhile, and the
+        # stream's waits for it (a report of 1000 batches of one sample took 1.6 ms, 0.5 ms now).
+        lat = np.zeros(0)
+        if batches:
+            sizes = [len(t) for _, t in batches]
+            arrived = np.repeat(np.fromiter((a for a, _ in batches), dtype=np.int64, count=len(batches)), sizes)
+            lat = (arrived - np.concatenate([t for _, t in batches]).astype(np.int64)) / 1e6
         if lat.size:
             report["latency_ms"] = {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
                                     "n": int(lat.size)}
