@@ -1,5 +1,7 @@
 """The simulated board and motion: the seed's formulas inverted, exact rates, the script's content."""
 
+import threading
+
 import numpy as np
 import pytest
 
@@ -182,6 +184,20 @@ def test_simulator_is_deterministic_and_independent_of_batching():
     assert np.array_equal(whole, np.concatenate([p[0] for p in parts]))
     assert np.array_equal(whole_truth, np.concatenate([p[1] for p in parts]))
     assert not np.array_equal(whole["counts"], Simulator(seed=10).next_batch(400, 0)[0]["counts"])
+
+
+def test_samples_computed_ahead_in_a_thread_are_the_same():
+    stop = threading.Event()
+    ahead = Simulator(rate_hz=1000.0, seed=9)
+    thread = ahead.compute_ahead(stop)
+    try:
+        got = [ahead.next_batch(n, 0)[0] for n in (1, 700, 1, 1500, 3)]  # within, across and beyond blocks
+    finally:
+        stop.set()
+        thread.join(5)
+    assert not thread.is_alive()
+    expected, _ = Simulator(rate_hz=1000.0, seed=9).next_batch(2205, 0)
+    assert np.array_equal(np.concatenate(got), expected)
 
 
 def test_simulator_noise_matches_the_parameters():

@@ -7,6 +7,7 @@ ROS 2 bag) back onto the live keys (replay.py).
 
 import argparse
 import math
+import threading
 import time
 
 import zenoh
@@ -232,6 +233,8 @@ def publish_sim(svc: Service, sim: Simulator, batch: int, speed: float = 1.0) ->
     raw_pub = svc.session.declare_publisher(keys.raw(svc.device), **options)
     truth_pub = svc.session.declare_publisher(keys.truth(svc.device), **options)
     schedule = Schedule(batch / (sim.rate_hz * speed), time.monotonic())
+    computed = threading.Event()  # set: the thread computing the samples ahead ends
+    sim.compute_ahead(computed)
     # Built when a status is published: updated for every batch of one sample, it cost more than the sample.
     svc.detail = lambda: {"source": "sim", "motion": sim.motion.script, "rate_hz": sim.rate_hz, "speed": speed,
                           "batch": batch, "samples_published": svc.counters["samples_published"],
@@ -264,7 +267,9 @@ def publish_sim(svc: Service, sim: Simulator, batch: int, speed: float = 1.0) ->
             raw_pub.put(codec.encode(Kind.RAW, raw))
             truth_pub.put(codec.encode(Kind.TRUTH, truth))
             svc.count("samples_published", batch)
+            sim.idle()
     finally:
+        computed.set()
         raw_pub.undeclare()
         truth_pub.undeclare()
 

@@ -1,5 +1,8 @@
 """The simulator: consecutive batches of RAW records from the simulated board, with their TRUTH."""
 
+import queue
+import threading
+
 import numpy as np
 
 from imubus_contract import frames, messages
@@ -8,10 +11,10 @@ from .board import Board, BoardParams, readings
 from .motion import Motion
 
 DEFAULT_RATE_HZ = 200.0
-# Samples are computed this far ahead (s), up to AHEAD_MAX samples: one vectorised call costs about 1 ms
-# and then 1.7 µs a sample, so a 1 kHz stream published a sample at a time would otherwise spend most of
-# its CPU here (12 µs a sample 0.1 s ahead, 3.8 µs 0.5 s ahead). The cap bounds the pause a block
-# makes in a fast stream (about 4 ms).
+# Samples are computed in blocks of this much time (s), up to AHEAD_MAX samples: one vectorised call costs
+# about 0.5 ms and then 1 µs a sample, so a 1 kHz stream published a sample at a time would otherwise spend
+# most of its CPU here (12 µs a sample in blocks of 0.1 s, 3.8 µs in blocks of 0.5 s). The cap bounds the
+# pause a block makes in a fast stream (about 4 ms) when it is not computed ahead (compute_ahead).
 AHEAD_S = 0.5
 AHEAD_MAX = 2000
 
@@ -31,6 +34,8 @@ class Simulator:
         self._block = max(1, min(round(self.rate_hz * AHEAD_S), AHEAD_MAX))
         self._ahead = self._compute(0)
         self._next = 0  # index in _ahead of the first sample not returned yet
+        self._blocks: queue.Queue | None = None  # blocks computed by compute_ahead(), in order
+        self._taken = False  # next_batch() took a block computed ahead since the last idle()
 
     def next_batch(self, n: int, t_host_ns: int | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The next n samples as (RAW, TRUTH) record arrays; t_host_ns is a scalar or one per sample.
@@ -38,15 +43,56 @@ class Simulator:
         They are slices of the samples computed ahead, each returned once: writable, and the caller's.
         """
         if self._next + n > len(self._ahead[0]):
-            rest = tuple(part[self._next:] for part in self._ahead)
-            more = self._compute(max(n - len(rest[0]), self._block))
-            self._ahead = tuple(np.concatenate([old, new]) for old, new in zip(rest, more))
+            parts = [tuple(part[self._next:] for part in self._ahead)]
+            while sum(len(p[0]) for p in parts) < n or len(parts) == 1:
+                parts.append(self._compute(self._block) if self._blocks is None else self._next_block())
+            if not len(parts[0][0]):
+                parts.pop(0)  # the usual case, a batch that divides the block: no copy
+            self._ahead = parts[0] if len(parts) == 1 else tuple(np.concatenate(f) for f in zip(*parts))
             self._next = 0
         a, b = self._next, self._next + n
         self._next = b
         raw, truth = self._ahead[0][a:b], self._ahead[1][a:b]
         raw["t_host_ns"] = truth["t_host_ns"] = t_host_ns
         return raw, truth
+
+    def compute_ahead(self, stop: threading.Event) -> threading.Thread:
+        """Compute the blocks next_batch() takes in a thread of its own, one block ahead, until stop is set:
+        a stream published a sample at a time then does not pause for a block. The next block is computed
+        once the caller says it is idle() after taking one (with a short GIL switch interval,
+        service.SWITCH_INTERVAL_S, its next sample waits little for it). Call it before the first
+        next_batch(); returns the thread."""
+        self._blocks, self._wanted = queue.Queue(), threading.Event()
+        self._wanted.set()  # the first block
+        thread = threading.Thread(target=self._produce, args=(stop,), name="sim-ahead", daemon=True)
+        thread.start()
+        return thread
+
+    def idle(self) -> None:
+        """The caller has sent what next_batch() returned: if that took a computed block, compute the next now."""
+        if self._taken:
+            self._taken = False
+            self._wanted.set()
+
+    def _produce(self, stop: threading.Event) -> None:
+        while not stop.is_set():
+            if not self._wanted.wait(0.1):
+                continue
+            self._wanted.clear()
+            try:
+                self._blocks.put(self._compute(self._block))
+            except Exception as e:  # next_batch() raises it
+                self._blocks.put(e)
+
+    def _next_block(self) -> tuple[np.ndarray, np.ndarray]:
+        """The block computed ahead (waiting for it if it is not ready: then it is asked for at once)."""
+        if self._blocks.empty():
+            self._wanted.set()
+        block = self._blocks.get()
+        self._taken = True
+        if isinstance(block, Exception):
+            raise RuntimeError(f"the simulator's samples could not be computed: {block}") from block
+        return block
 
     def _compute(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         """The next n samples not computed yet, without host times (the noise does not depend on n)."""
