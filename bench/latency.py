@@ -1,6 +1,6 @@
 """End-to-end latency of the imubus pipeline against bare Zenoh hops, measured in one run.
 
-  python bench/latency.py [--rate 200] [--seconds 10] [--batch 1] [--secure]
+  python bench/latency.py [--rate 200] [--seconds 10] [--rounds 1] [--batch 1] [--secure]
 
 Chain "pipeline": acquire (simulator) -> calibrate -> fuse (--algorithm, the default one unless
 told), each a real process, and this script subscribed to its attitude key. Chain "bare": bench/zenoh_hop.py as a source and two
@@ -8,7 +8,8 @@ pass-through relays, and this script subscribed to the last relay's key. Both ch
 Zenoh hops, run one after the other on loopback as peers with multicast off, meeting at a
 rendezvous this script's own session listens on. Latency of a sample = time.time_ns() on arrival
 here - its t_host_ns. The first --warmup seconds of data are discarded. CPU per sample is the
-chain's processes' user + system time over the measurement window (from /proc), per sample.
+chain's processes' user + system time over the measurement window (from /proc), per sample. With
+--rounds N the chains take turns N times and each one's figures are pooled over its rounds.
 
 With --secure, both chains run once more as clients of a secured router (TLS, user/password
 authentication, access control: `imubus secure init`), held by this script's session, with the
@@ -97,12 +98,19 @@ class Result:
     error: str | None = None
 
     @classmethod
-    def of(cls, name: str, seq: np.ndarray, lat_ns: np.ndarray, cpu_s: dict, seconds: float) -> "Result":
-        if lat_ns.size == 0:
+    def of(cls, name: str, rounds: list) -> "Result":
+        """The figures of a chain's rounds pooled: each round a (seq, latency ns, CPU s per process, seconds)
+        window, or why it failed."""
+        failed = [r for r in rounds if isinstance(r, str)]
+        if failed:
+            return cls(name, error=failed[0])
+        ms = np.concatenate([lat for _, lat, _, _ in rounds]) / 1e6
+        if ms.size == 0:
             return cls(name, error="no samples in the measurement window")
-        ms = lat_ns / 1e6
         p50, p99 = np.percentile(ms, [50, 99])
-        lost = int(seq.max() - seq.min() + 1 - np.unique(seq).size)
+        lost = sum(int(seq.max() - seq.min() + 1 - np.unique(seq).size) for seq, _, _, _ in rounds if seq.size)
+        cpu_s = {proc: sum(r[2][proc] for r in rounds) for proc in rounds[0][2]}
+        seconds = sum(r[3] for r in rounds)
         stages = {proc: (c / ms.size * 1e6, c / seconds) for proc, c in cpu_s.items()}
         return cls(name, int(ms.size), lost, float(p50), float(p99), float(ms.max()),
                    sum(cpu_s.values()) / ms.size * 1e6, stages)
@@ -232,8 +240,9 @@ def open_bus(secure_dir: Path | None):
         "--zenoh-connect", f"tls/localhost:{port}"]
 
 
-def measure(name: str, build, args, secure_dir: Path | None = None) -> Result:
-    """Run one chain against a fresh rendezvous session of this script; the result."""
+def measure(name: str, build, args, secure_dir: Path | None = None) -> tuple | str:
+    """Run one chain against a fresh rendezvous session of this script; its window (see Result.of) or why it
+    failed."""
     zs, rendezvous, flags = open_bus(secure_dir)
     try:
         key, cmds, decode = build(args, flags)
@@ -248,13 +257,25 @@ def measure(name: str, build, args, secure_dir: Path | None = None) -> Result:
     finally:
         zs.close()
     if isinstance(window, str):
-        return Result(name, error=window)
+        return window
     if collector.errors:
         log(f"{name}: {collector.errors} payloads failed to decode")
     start_ns, end_ns, cpu_s = window
-    result = Result.of(name, *collector.window(start_ns, end_ns), cpu_s, (end_ns - start_ns) / 1e9)
-    log(f"{name}: {result.samples} samples measured")
-    return result
+    seq, lat_ns = collector.window(start_ns, end_ns)
+    log(f"{name}: {len(seq)} samples measured")
+    return seq, lat_ns, cpu_s, (end_ns - start_ns) / 1e9
+
+
+def measure_rounds(chains: list, args, secure_dir: Path | None = None, suffix: str = "") -> list[Result]:
+    """Each chain --rounds times, the chains taking turns (a machine whose speed drifts over the run then
+    slows them alike); their pooled results."""
+    rounds: dict[str, list] = {name + suffix: [] for name, _ in chains}
+    for k in range(args.rounds):
+        if args.rounds > 1:
+            log(f"round {k + 1} of {args.rounds}")
+        for name, build in chains:
+            rounds[name + suffix].append(measure(name + suffix, build, args, secure_dir))
+    return [Result.of(name, windows) for name, windows in rounds.items()]
 
 
 def run_chain(name: str, cmds, collector: Collector, procs: Processes, args) -> tuple[int, int, dict] | str:
@@ -291,9 +312,10 @@ def run_chain(name: str, cmds, collector: Collector, procs: Processes, args) -> 
 
 def table(results: list[Result], args) -> str:
     """The results as a small text table, with the pipeline/bare ratios when both ran."""
-    expected = round(args.rate * args.seconds)
+    expected = round(args.rate * args.seconds * args.rounds)
+    rounds = f" in each of {args.rounds} rounds" if args.rounds > 1 else ""
     lines = [f"rate {args.rate:g} Hz, batch {args.batch}, {args.seconds:g} s measured after {args.warmup:g} s "
-             f"warm-up (about {expected} samples expected), 3 Zenoh hops each",
+             f"warm-up{rounds} (about {expected} samples expected), 3 Zenoh hops each",
              f"{'chain':<14}{'samples':>9}{'lost':>6}{'p50 ms':>10}{'p99 ms':>10}{'max ms':>10}{'cpu us':>10}"]
     for r in results:
         if r.error:
@@ -336,7 +358,11 @@ def make_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--rate", type=float, default=200.0, metavar="HZ", help="sample rate of both sources")
-    p.add_argument("--seconds", type=float, default=10.0, help="measurement time per chain, after the warm-up")
+    p.add_argument("--seconds", type=float, default=10.0, help="measurement time per chain and round, after the "
+                                                                   "warm-up")
+    p.add_argument("--rounds", type=int, default=1, metavar="N",
+                   help="measure the chains N times, taking turns, and pool the figures: on a machine whose speed "
+                        "drifts (a shared host), the ratios move less")
     p.add_argument("--batch", type=int, default=1, metavar="N", help="samples per published payload")
     p.add_argument("--warmup", type=float, default=1.0, metavar="SECONDS",
                    help="data discarded after the first sample arrives")
@@ -359,8 +385,8 @@ def main(argv: list[str] | None = None) -> int:
     """Run the chains one after the other, print the table; 1 if a chain failed."""
     parser = make_parser()
     args = parser.parse_args(argv)
-    if not (args.rate > 0 and args.seconds > 0 and args.batch >= 1 and args.warmup >= 0):
-        parser.error("--rate and --seconds must be > 0, --batch >= 1, --warmup >= 0")
+    if not (args.rate > 0 and args.seconds > 0 and args.batch >= 1 and args.warmup >= 0 and args.rounds >= 1):
+        parser.error("--rate and --seconds must be > 0, --batch and --rounds >= 1, --warmup >= 0")
     try:
         keys.check_name(args.device, "device")
     except ValueError as e:
@@ -376,13 +402,14 @@ def main(argv: list[str] | None = None) -> int:
         args.side_by_side = build.algorithms
         chains.append((f"pipeline[{args.side_by_side}]", build))
     chains.append(("bare", bare_commands))
-    results = [measure(name, build, args) for name, build in chains
-               if args.only is None or name.startswith(args.only)]
+    def wanted(some):
+        return [(name, build) for name, build in some if args.only is None or name.startswith(args.only)]
+
+    results = measure_rounds(wanted(chains), args)
     if args.secure:
         with tempfile.TemporaryDirectory(prefix="imubus-bench-secure-") as tmp:
             secure.init(Path(tmp) / "dep")
-            results += [measure(f"{name}-tls", build, args, Path(tmp) / "dep") for name, build in chains[:1] + chains[-1:]
-                        if args.only is None or name.startswith(args.only)]
+            results += measure_rounds(wanted(chains[:1] + chains[-1:]), args, Path(tmp) / "dep", "-tls")
     print(table(results, args))
     return 1 if any(r.error for r in results) else 0
 
