@@ -13,10 +13,11 @@ from .motion import Motion
 DEFAULT_RATE_HZ = 200.0
 # Samples are computed in blocks of this much time (s), up to AHEAD_MAX samples: one vectorised call costs
 # about 0.5 ms and then 1 µs a sample, so a 1 kHz stream published a sample at a time would otherwise spend
-# most of its CPU here (12 µs a sample in blocks of 0.1 s, 3.8 µs in blocks of 0.5 s). The cap bounds the
-# pause a block makes in a fast stream (about 4 ms) when it is not computed ahead (compute_ahead).
-AHEAD_S = 0.5
-AHEAD_MAX = 2000
+# most of its CPU here (12 µs a sample in blocks of 0.1 s, 3.8 µs in blocks of 0.5 s). A block delays the
+# samples published while it is computed, even in a thread of its own (compute_ahead): long blocks leave
+# fewer of them (at 1 kHz, 4 to 8 in every 4000 instead of 2 to 3 in every 500).
+AHEAD_S = 4.0
+AHEAD_MAX = 32_000
 
 
 class Simulator:
