@@ -1,12 +1,15 @@
 """The live path, CALIBRATED records in and ATTITUDE records out (Runner.fuse), gives what run() and records()
 give for the same messages, for every filter a live fuse runs: one compiled call does their work."""
 
+import argparse
+
 import numpy as np
 import pytest
 
-from imubus_contract import messages
+from imubus_contract import codec, messages
+from imubus_contract.service import Service
 from imubus_contract.messages import ACC_SATURATED, GYRO_SATURATED, GYRO_Z_ABSENT, RESTART
-from imubus_fuse import attitude, filters
+from imubus_fuse import attitude, filters, service
 
 LIVE = [n for n in filters.names() if not filters.create(n).offline_only]
 
@@ -76,3 +79,21 @@ def test_fuse_equals_run_and_records_message_by_message(name, kind):
 def test_an_empty_message_gives_no_records():
     runner = attitude.Runner(filters.create(LIVE[0]))
     assert len(runner.fuse(messages.empty(messages.Kind.CALIBRATED, 0))) == 0
+
+
+def test_a_batch_larger_than_a_payload_is_published_in_parts(monkeypatch):
+    # A worker that fell behind merges its queued batches; what one ATTITUDE payload cannot hold goes in the next.
+    monkeypatch.setattr(service, "MOST_ATTITUDE", 400)
+    sent = []
+    publisher = argparse.Namespace(put=sent.append)
+    svc = Service("fuse", argparse.Namespace(device="parts", log_level="WARNING", duration=None, status_period=1.0))
+    svc.session = argparse.Namespace(declare_publisher=lambda *a, **k: publisher)
+    pipeline = service.Pipeline(svc, filters.create("inertial"), None, 10)
+    batch = _stream("restarts")
+    pipeline.fuse(batch)
+    parts = [codec.decode(bytes(p), expected=messages.Kind.ATTITUDE)[1] for p in sent]
+    assert [len(p) for p in parts] == [400, 400, 100]
+    expected = attitude.Runner(filters.create("inertial")).fuse(batch)
+    expected["flags"][0] |= RESTART  # the stream's first sample
+    np.testing.assert_array_equal(np.concatenate(parts), expected)
+    assert pipeline.samples == svc.counters["samples"] == 900 and svc.counters["batches"] == 1

@@ -71,9 +71,17 @@ class SeqWatch:
     def follow(self, batch: np.ndarray) -> Seen:
         """observe() a decoded batch and flag what it showed (GAP after a hole, RESTART where seq went
         back unannounced), so that this stage and the later ones act on it."""
+        if len(batch) == 1 and self.last is not None:  # a sample a message: the usual case in a few steps
+            seq, flags = int(batch["seq"][0]), int(batch["flags"][0])
+            if seq == self.last + 1 and not flags & RESTART:
+                self.last = seq
+                return _ONE_IN_ORDER
         seen = self.observe(batch["seq"], batch["flags"])
         if seen.in_order:
             return seen
         batch["flags"][seen.after_hole] |= GAP
         batch["flags"][seen.restart] |= RESTART
         return seen
+
+
+_ONE_IN_ORDER = in_order(1)

@@ -25,6 +25,7 @@ from . import attitude
 from .filters import Filter
 
 STOP_DRAIN_S = 5.0  # at shutdown, how long the workers may take to fuse what is still queued
+MOST_ATTITUDE = codec.max_records(Kind.ATTITUDE)  # records one payload holds
 
 
 class BatchQueue:
@@ -174,9 +175,8 @@ class Pipeline:
 
     def _process(self, batch, batches: int = 1) -> None:
         first = not self.batches
-        most = codec.max_records(Kind.ATTITUDE)
-        for a in range(0, len(batch), most):  # one payload, unless a worker merged more than one holds
-            part = batch[a:a + most] if len(batch) > most else batch
+        for a in range(0, len(batch), MOST_ATTITUDE):  # one payload, unless a worker merged more than one holds
+            part = batch[a:a + MOST_ATTITUDE] if len(batch) > MOST_ATTITUDE else batch
             payload, records = codec.new_payload(Kind.ATTITUDE, len(part))
             try:
                 self.runner.fuse(part, records)
