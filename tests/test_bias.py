@@ -1,12 +1,20 @@
 """Online gyro-bias tracking (imubus_calibrate.bias): convergence at rest, immunity to slow rotation, clamp."""
 
+import logging
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
+from imubus_acquire.board import BoardParams
+from imubus_acquire.sim import Simulator
 from imubus_calibrate.bias import DEG, BiasParams, BiasTracker
-from imubus_contract import messages
+from imubus_calibrate.convert import Conversion
+from imubus_calibrate.profiles import load_profile
+from imubus_calibrate.service import LiveCalibration
+from imubus_calibrate.stillness import StillLimits
+from imubus_contract import codec, messages
 
 G = 9.80665
 RATE_HZ = 100.0
@@ -99,6 +107,25 @@ def test_records_corrected_in_place_match_update(batch):
     np.testing.assert_array_equal(records["gyro"], expected)
     assert not np.array_equal(expected, gyro)
     assert a.bias_dps == b.bias_dps and a.updates == b.updates > 0
+
+
+def test_the_live_service_tracks_message_by_message_as_the_offline_tracker():
+    # LiveCalibration converts and tracks a payload's records in one compiled call, resumed from Python at
+    # each window assessment: the same samples as the conversion then the tracker over the whole stream.
+    # 3 s at rest, then moving; the gyro's zero 0.75 and -0.5 deg/s off the datasheet's, a bias to track.
+    raw, _ = Simulator(1000.0, seed=3, params=BoardParams(gyro_zero_rate_v=(1.2315, 1.229))).next_batch(6000, 0)
+    params = BiasParams(rest_s=1.0, confirm_s=0.5)
+    svc = SimpleNamespace(log=logging.getLogger("test_bias"), device="live0", detail=None,
+                          count=lambda *a: None, drop=lambda *a: None, count_seen=lambda *a: None)
+    live = LiveCalibration(svc, load_profile("acc_gyro"), StillLimits(), measure=False, bias=params)
+    got = np.concatenate([live.process(codec.view(codec.encode(messages.Kind.RAW, raw[i:i + 1]))[1])[1]
+                          for i in range(len(raw))])
+    conversion = Conversion(load_profile("acc_gyro"))
+    expected = conversion.calibrate_batch(raw, extra_flags=messages.ZERO_RATE_UNCALIBRATED)
+    offline = BiasTracker(axes=(True, True, conversion.has_z), params=params)
+    expected["gyro"] = offline.update(expected["t_sensor_ns"], expected["gyro"], expected["acc"])
+    np.testing.assert_array_equal(got, expected)
+    assert live.tracker.updates == offline.updates > 0
 
 
 @pytest.mark.parametrize("axis", [0, 1])

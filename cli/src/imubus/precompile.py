@@ -24,11 +24,11 @@ def run(args: argparse.Namespace) -> int:
     """Compile every kernel, saying which and how long each took; 0."""
     stopping.release()  # offline work: Ctrl-C interrupts it
     # Imported here: the other commands need none of this.
-    import numpy as np
+    from imubus_calibrate import service as calibrate_service
     from imubus_calibrate.bias import BiasTracker
     from imubus_calibrate.convert import Conversion
     from imubus_calibrate.profiles import load_profile
-    from imubus_calibrate.stillness import StillLimits, assess
+    from imubus_calibrate.stillness import StillLimits
     from imubus_contract import messages
     from imubus_fuse import filters
     from imubus_fuse.service import warm
@@ -36,11 +36,11 @@ def run(args: argparse.Namespace) -> int:
     def conversion():
         Conversion(load_profile("acc_gyro")).calibrate_batch(messages.empty(messages.Kind.RAW, 1))
 
-    def rest_test():
-        assess(np.arange(2.0), np.ones((2, 3)), np.zeros((2, 2)), StillLimits())
+    def live():
+        calibrate_service.warm(Conversion(load_profile("acc_gyro")), StillLimits())
 
     steps = [("calibrate: conversion", conversion), ("calibrate: bias tracking", BiasTracker),
-             ("calibrate: rest test", rest_test)]
+             ("calibrate: live messages and rest test", live)]
     steps += [(f"fuse: {name}", lambda name=name: warm(filters.create(name))) for name in filters.names()]
     started = time.monotonic()
     for k, (what, step) in enumerate(steps, 1):

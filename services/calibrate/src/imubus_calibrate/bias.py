@@ -145,17 +145,29 @@ class BiasTracker:
         if not len(t) == len(gyro) == len(acc):
             raise ValueError(f"bias tracking: {len(t)} times, {len(gyro)} gyro and {len(acc)} acc samples")
         corrected = np.empty((len(t), 3))
-        self._track(t, unit, gyro, acc, corrected)
+        self._track(t, unit, gyro, acc, corrected, *kernel.track(*self.kernel_args, t, unit, gyro, acc, corrected, 0))
         return corrected
+
+    @property
+    def kernel_args(self) -> tuple:
+        """(state, params, window, pending): what kernel.track() works on, for a caller that runs it itself."""
+        return self._state, self._params, self._win, self._pending
 
     def correct(self, records: np.ndarray) -> None:
         """update() on CALIBRATED records, their gyro corrected in place: the live path, without copies."""
         gyro = records["gyro"]
-        self._track(records["t_sensor_ns"], 1e9, gyro, records["acc"], gyro)
+        self.resume(records, *kernel.track(*self.kernel_args, records["t_sensor_ns"], 1e9, gyro, records["acc"],
+                                           gyro, 0))
 
-    def _track(self, t, unit, gyro, acc, corrected) -> None:
-        """The kernel over a batch, with what Python does when it stops (assess the window, grow a buffer)."""
-        i, why = kernel.track(self._state, self._params, self._win, self._pending, t, unit, gyro, acc, corrected, 0)
+    def resume(self, records: np.ndarray, i: int, why: int) -> None:
+        """Go on with correct() of records where kernel.track() stopped, at sample i, for why."""
+        if why != kernel.DONE:
+            gyro = records["gyro"]
+            self._track(records["t_sensor_ns"], 1e9, gyro, records["acc"], gyro, i, why)
+
+    def _track(self, t, unit, gyro, acc, corrected, i: int, why: int) -> None:
+        """What Python does where the kernel stopped (assess the window, grow a buffer), and the kernel again from
+        sample i, until the batch is done."""
         while why != kernel.DONE:
             s = self._state[0]
             if why == kernel.ASSESS:
@@ -166,5 +178,4 @@ class BiasTracker:
                 self._win = np.concatenate([self._win, np.empty_like(self._win)])
             else:
                 self._pending = np.concatenate([self._pending, np.empty_like(self._pending)])
-            i, why = kernel.track(self._state, self._params, self._win, self._pending, t, unit, gyro, acc, corrected,
-                                  i)
+            i, why = kernel.track(*self.kernel_args, t, unit, gyro, acc, corrected, i)

@@ -9,7 +9,7 @@ from imubus_contract import messages
 from imubus_contract.units import DEG, STANDARD_GRAVITY
 
 from .calibration import Calibration
-from .kernel import MAX_CHANNELS, PARAMS, calibrate_rows
+from .kernel import MAX_CHANNELS, PARAMS, calibrate_and_track, calibrate_rows
 from .profiles import AXES, Profile
 
 
@@ -163,6 +163,11 @@ class Conversion:
         """calibrate() of the read-only RAW records of a payload (codec.view) into CALIBRATED records out, in
         place: the live path; how many samples are not finite."""
         return calibrate_rows(self._params, self._z_absent | extra_flags, self._no_bias, raw, out)
+
+    def fill_and_track(self, raw: np.ndarray, out: np.ndarray, extra_flags: int, tracker) -> tuple[int, int, int]:
+        """fill(), then the bias tracker (a BiasTracker) over out, in one compiled call: (non-finite samples, then
+        where and why the tracker stopped, for tracker.resume(); with non-finite samples, nothing was tracked)."""
+        return calibrate_and_track(self._params, self._z_absent | extra_flags, raw, out, *tracker.kernel_args)
 
 
 def _params(c: Conversion) -> np.ndarray:

@@ -7,6 +7,10 @@ call)."""
 import numba
 import numpy as np
 
+from .bias_kernel import track
+
+NOT_TRACKED = -1  # calibrate_and_track(): non-finite samples, the bias left for the caller to track
+
 MAX_CHANNELS = 6  # a RAW record's counts
 
 # The conversion's constants, one record (see calibrate_rows); channel j < m of each field.
@@ -57,3 +61,16 @@ def calibrate_rows(params, add_flags, bias, raw, out):
         o.calibration_id = c.calibration_id
         non_finite += not finite
     return non_finite
+
+
+@numba.njit(cache=True, error_model="numpy")
+def calibrate_and_track(params, add_flags, raw, out, state, track_params, win, pend):
+    """calibrate_rows() without a bias, then bias_kernel.track() over out, its gyro corrected in place: a live
+    message's work in one call. (non-finite samples, then track()'s (i, why)); with non-finite samples
+    nothing is tracked (why NOT_TRACKED): the caller drops them first."""
+    non_finite = calibrate_rows(params, add_flags, np.zeros(3), raw, out)
+    if non_finite:
+        return non_finite, 0, NOT_TRACKED
+    gyro = out["gyro"]
+    i, why = track(state, track_params, win, pend, out["t_sensor_ns"], 1e9, gyro, out["acc"], gyro, 0)
+    return 0, i, why

@@ -80,33 +80,37 @@ class LiveCalibration:
         if self.tracker is None:
             log.info("bias tracking off")
         svc.detail = self.detail  # built when a status is published
-        # The compiled conversion and rest test are loaded (or, without numba's cache, compiled) now, not in the
-        # stream.
-        self.conversion.calibrate_batch(messages.empty(messages.Kind.RAW, 1))
-        assess(np.arange(2.0), np.ones((2, 3)), np.zeros((2, 2)), still)
+        warm(self.conversion, still)
 
     # -- the stream ---------------------------------------------------------------------------------
     def process(self, raw: np.ndarray) -> tuple[bytearray, np.ndarray]:
         """A RAW batch (a payload's read-only records will do) -> the CALIBRATED payload to publish and a view
         of its records (non-finite samples dropped); GAP and RESTART flag what the input's seq showed."""
         with self._lock:
-            if self.zero_rate_state == "measuring":
+            measuring = self.zero_rate_state == "measuring"
+            if measuring:
                 self._measure(raw)
             extra = 0 if self._zero_measured() else messages.ZERO_RATE_UNCALIBRATED
             payload, out = codec.new_payload(messages.Kind.CALIBRATED, len(raw))
-            non_finite = self.conversion.fill(raw, out, extra_flags=extra)
+            tracking = self.tracker is not None and not measuring
+            if tracking:  # the conversion and the bias tracker in one call, as a sample a message needs
+                non_finite, i, why = self.conversion.fill_and_track(raw, out, extra, self.tracker)
+            else:
+                non_finite = self.conversion.fill(raw, out, extra_flags=extra)
             self.svc.count_seen(self.seqs.follow(out))  # the flags come with the records: flagged in out
             if non_finite:
                 self.svc.drop("non_finite", f"{non_finite} sample(s) with non-finite values", non_finite)
                 kept = out[finite_rows(out)]
                 payload, out = codec.new_payload(messages.Kind.CALIBRATED, len(kept))
                 out[:] = kept
-            if self.tracker is not None and len(out):
-                if self.zero_rate_state == "measuring":
-                    out["gyro"] -= self.tracker.bias  # held while the zero rate is measured
-                else:
+            if tracking:
+                if non_finite:
                     self.tracker.correct(out)
-                    self._log_bias_state()
+                else:
+                    self.tracker.resume(out, i, why)
+                self._log_bias_state()
+            elif self.tracker is not None:
+                out["gyro"] -= self.tracker.bias  # held while the zero rate is measured
         return payload, out
 
     # -- zero rate ----------------------------------------------------------------------------------
@@ -260,6 +264,17 @@ class LiveCalibration:
             if self.tracker.reason:
                 detail["bias_reason"] = self.tracker.reason
         return detail
+
+
+def warm(conversion: Conversion, still: StillLimits) -> None:
+    """Load (or, without numba's cache, compile) what a live message runs, now rather than in the stream:
+    the conversion with and without the bias tracker, and the rest test."""
+    tracker = BiasTracker(limits=still)  # a throwaway one: no samples go in
+    _, raw = codec.view(codec.encode(messages.Kind.RAW, messages.empty(messages.Kind.RAW, 0)))
+    _, out = codec.new_payload(messages.Kind.CALIBRATED, 0)
+    conversion.fill(raw, out)
+    conversion.fill_and_track(raw, out, 0, tracker)
+    assess(np.arange(2.0), np.ones((2, 3)), np.zeros((2, 2)), still)
 
 
 def _reply_json(query: zenoh.Query, key: str, body: dict) -> None:
