@@ -196,3 +196,20 @@ def test_status_reports_signed_by_a_key_are_told_from_forged_ones():
     assert not signed_by(report, b"other key")
     assert not signed_by({**report, "state": "stopped"}, key)  # any change breaks it
     assert not signed_by({"service": "acquire"}, key)
+
+
+def test_status_latency_covers_every_sample_of_batches_of_one_and_of_many(monkeypatch):
+    import argparse
+
+    from imubus_contract import service
+
+    svc = service.Service("x", argparse.Namespace(device="d", log_level="WARNING", duration=None, status_period=1.0))
+    monkeypatch.setattr(service.time, "time_ns", lambda: 10_000_000)
+    one, many = empty(Kind.CALIBRATED, 1), empty(Kind.CALIBRATED, 3)
+    one["t_host_ns"], many["t_host_ns"] = 9_000_000, [8_000_000, 7_000_000, 6_000_000]
+    svc.observe_latency(one["t_host_ns"])
+    svc.observe_latency(many["t_host_ns"])
+    many["t_host_ns"] = 0  # what was observed is kept, not the message it came from
+    latency = svc.status()["latency_ms"]
+    assert latency["n"] == 4 and latency["p50"] == pytest.approx(2.5)  # 1, 2, 3 and 4 ms
+    assert "latency_ms" not in svc.status()  # each report covers the batches since the one before

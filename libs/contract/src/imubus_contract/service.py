@@ -218,8 +218,11 @@ class Service:
 
     def observe_latency(self, t_host_ns: np.ndarray) -> None:
         """Record end-to-end latency from the samples' host receive times (ns) to now; ms in the status."""
+        # Their own copy (an int for one sample), not a view that keeps the whole message alive until the
+        # next report: a message's memory is then used again by the next, still in the caches.
+        times = int(t_host_ns[0]) if len(t_host_ns) == 1 else np.array(t_host_ns, dtype=np.int64)
         with self._lock:
-            self._latency.append((time.time_ns(), t_host_ns))
+            self._latency.append((time.time_ns(), times))
 
     def status(self) -> dict:
         """The current status report as a dict."""
@@ -237,13 +240,10 @@ class Service:
             "uptime_s": round(time.monotonic() - self._started, 3), "time_ns": time.time_ns(),
             "counters": counters, "rates_hz": rates, "detail": detail,
         }
-        # One numpy call over all batches, not one per batch: this thread holds the GIL meanwhile, and the
-        # stream's waits for it (a report of 1000 batches of one sample took 1.6 ms, 0.5 ms now).
-        lat = np.zeros(0)
-        if batches:
-            sizes = [len(t) for _, t in batches]
-            arrived = np.repeat(np.fromiter((a for a, _ in batches), dtype=np.int64, count=len(batches)), sizes)
-            lat = (arrived - np.concatenate([t for _, t in batches]).astype(np.int64)) / 1e6
+        # One numpy call over the batches of one sample, not one each: this thread holds the GIL meanwhile, and
+        # the stream's waits for it (a report of 1000 such batches took 1.6 ms, 0.5 ms now).
+        ones = np.array([b for b in batches if type(b[1]) is int], dtype=np.int64).reshape(-1, 2)
+        lat = np.concatenate([ones[:, 0] - ones[:, 1]] + [a - t for a, t in batches if type(t) is not int]) / 1e6
         if lat.size:
             report["latency_ms"] = {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
                                     "n": int(lat.size)}

@@ -11,11 +11,15 @@ from .board import Board, BoardParams, readings
 from .motion import Motion
 
 DEFAULT_RATE_HZ = 200.0
-# Samples are computed in blocks of this much time (s), up to AHEAD_MAX samples: one vectorised call costs
+# Samples are computed in blocks of this much time (s), up to BLOCK_MAX samples: one vectorised call costs
 # about 0.5 ms and then 1 µs a sample, so a 1 kHz stream published a sample at a time would otherwise spend
-# most of its CPU here (12 µs a sample in blocks of 0.1 s, 3.8 µs in blocks of 0.5 s). A block delays the
-# samples published while it is computed, even in a thread of its own (compute_ahead): long blocks leave
-# fewer of them (at 1 kHz, 4 to 8 in every 4000 instead of 2 to 3 in every 500).
+# most of its CPU here (12 µs a sample in blocks of 0.1 s, 3.8 µs in blocks of 0.5 s). The cap bounds the
+# pause a block makes in a fast stream (about 4 ms).
+BLOCK_S = 0.5
+BLOCK_MAX = 2000
+# Computed in a thread of their own (compute_ahead), blocks are longer: one still delays the samples
+# published while it is computed (the GIL, the CPU), and long blocks leave fewer of them (at 1 kHz, 4 to
+# 8 in every 4000 instead of 2 to 3 in every 500).
 AHEAD_S = 4.0
 AHEAD_MAX = 32_000
 
@@ -32,7 +36,7 @@ class Simulator:
         self.motion = Motion(int(motion_seq.generate_state(1)[0]), motion)
         self.board = Board(params, np.random.default_rng(noise_seq) if noise else None)
         self.seq = 0  # the sequence number of the first sample not computed yet
-        self._block = max(1, min(round(self.rate_hz * AHEAD_S), AHEAD_MAX))
+        self._block = max(1, min(round(self.rate_hz * BLOCK_S), BLOCK_MAX))
         self._ahead = self._compute(0)
         self._next = 0  # index in _ahead of the first sample not returned yet
         self._blocks: queue.Queue | None = None  # blocks computed by compute_ahead(), in order
@@ -63,6 +67,7 @@ class Simulator:
         once the caller says it is idle() after taking one (with a short GIL switch interval,
         service.SWITCH_INTERVAL_S, its next sample waits little for it). Call it before the first
         next_batch(); returns the thread."""
+        self._block = max(1, min(round(self.rate_hz * AHEAD_S), AHEAD_MAX))
         self._blocks, self._wanted = queue.Queue(), threading.Event()
         self._wanted.set()  # the first block
         thread = threading.Thread(target=self._produce, args=(stop,), name="sim-ahead", daemon=True)
