@@ -8,7 +8,7 @@ from imubus_contract import messages
 from imubus_contract.messages import GYRO_Z_ABSENT, HAS_BIAS, INPUT_REJECTED, RESTART
 
 from .filters.base import SAMPLE, Filter
-from .filters.driver import give, take
+from .filters.driver import NOT_FUSED, give, take
 from .filters.geometry import kernel
 
 
@@ -71,6 +71,12 @@ class Runner:
             out = messages.empty(messages.Kind.ATTITUDE, n)
         if not n:
             return out
+        if self._t_last is not None and getattr(self.filter, "fuse_records", None) is not None:
+            # The usual message, without a start: the filter's one call checks that, then fuses it.
+            last, t = self.filter.fuse_records(batch, out, self._t_last, self._calibration)
+            if last != NOT_FUSED:
+                self._t_last = t  # t_last itself if no sample was accepted
+                return out
         starts = self._starts(batch["flags"], batch["calibration_id"])
         if not len(starts):
             self._fuse(batch, out)

@@ -24,9 +24,9 @@ A second wrapper takes the live service's records, CALIBRATED in and ATTITUDE ou
 (fuse_records()): at one sample a message, each call from Python costs more than a step.
 
     @kernel
-    def _records(s, flat, fresh, p, src, inp, res, out, counts, t_last):
+    def _records(s, flat, fresh, p, src, inp, res, out, counts, t_last, before):
         return driver.records(_init, _step, _output, s, flat, fresh, p, src, inp, res, out, counts,
-                              HAS_BIAS_OR_0, t_last)
+                              HAS_BIAS_OR_0, t_last, before)
 
 numba's cache does not see edits to this file from the filters' caches (it keys them on the content
 of the file that defines the cached function): after changing it, remove the __pycache__ directories
@@ -52,6 +52,8 @@ OUTPUT = np.dtype([("up", "<f8", 3), ("q", "<f8", 4), ("bias", "<f8", 3), ("flag
 
 # Input flags that still describe the attitude computed from the sample, so they are passed on.
 PASSED_ON = np.uint32(GAP | RESTART | ZERO_RATE_UNCALIBRATED | ACC_SATURATED | GYRO_SATURATED | GYRO_Z_ABSENT)
+
+NOT_FUSED = -2  # records(): the batch holds a start, for the caller to split
 
 # What the guard decides for a sample.
 REJECT, WAIT, INIT, STEP = 0, 1, 2, 3  # WAIT: not initialised and no trusted accelerometer yet
@@ -231,15 +233,21 @@ def give(o, c, up, q, bias, flags):
 
 
 @numba.njit(inline="always", error_model="numpy")
-def records(init, step, output, s, flat, fresh, p, src, inp, res, out, counts, has_bias, t_last):
+def records(init, step, output, s, flat, fresh, p, src, inp, res, out, counts, has_bias, t_last, before):
     """loop() from CALIBRATED records src to ATTITUDE records out; (index of the last accepted sample or -1, its
     time). inp and res are scratch SAMPLE and OUTPUT records as long as src; t_last is the time (ns) before
-    the first sample. The caller splits a batch where the filter restarts."""
-    before = t_last
+    the first sample. The caller splits a batch where the filter restarts; given the calibration id of the
+    samples before (before >= 0), a batch where it would (a RESTART flag, another id) is left untouched and
+    (NOT_FUSED, t_last) returned."""
+    if before >= 0:
+        for i in range(len(src)):
+            if src[i].flags & RESTART or src[i].calibration_id != before:
+                return NOT_FUSED, t_last
+    t = t_last
     for i in range(len(src)):
         c = src[i]
-        take(inp[i], c.gyro, c.acc, (c.t_sensor_ns - before) * 1e-9, c.flags)
-        before = c.t_sensor_ns
+        take(inp[i], c.gyro, c.acc, (c.t_sensor_ns - t) * 1e-9, c.flags)
+        t = c.t_sensor_ns
     loop(init, step, output, s, flat, fresh, p, inp, res, counts, has_bias)
     last, t = -1, t_last
     for i in range(len(src)):
@@ -316,7 +324,8 @@ class KernelFilter(Filter):
         self._in_flat = self._in.view(np.float64)
         self._out = np.zeros(1, dtype=OUTPUT)
         self._out_flat = self._out.view(np.float64)
-        self._up, self._q, self._bias = UP, IDENTITY, ((0.0, 0.0, 0.0) if self.has_bias else None)
+        self._kept = (UP, IDENTITY, ((0.0, 0.0, 0.0) if self.has_bias else None))  # up, quaternion, bias
+        self._stale = False  # _kept is older than the last sample's outputs in _out
         # Load the compiled loop now (no samples: nothing changes), not when the first sample arrives.
         type(self)._loop(self._s, self._flat, self._fresh, self._p, self._in[:0], self._out[:0], self._counts)
 
@@ -333,15 +342,15 @@ class KernelFilter(Filter):
 
     @property
     def up(self):
-        return self._up
+        return self._outputs()[0]
 
     @property
     def quaternion(self):
-        return self._q
+        return self._outputs()[1]
 
     @property
     def bias(self):
-        return self._bias
+        return self._outputs()[2]
 
     @property
     def state(self) -> np.ndarray:
@@ -366,7 +375,8 @@ class KernelFilter(Filter):
         # run_samples on one sample without building arrays: the cost of one live sample.
         self._in_flat[:] = (gyro[0], gyro[1], gyro[2], acc[0], acc[1], acc[2], dt, acc_trusted, gyro_trusted)
         type(self)._loop(self._s, self._flat, self._fresh, self._p, self._in, self._out, self._counts)
-        return self._keep()
+        self._keep()
+        return int(self._out_flat[10])
 
     def run_samples(self, inp) -> Batch:
         out = np.empty(len(inp), dtype=OUTPUT)
@@ -376,25 +386,30 @@ class KernelFilter(Filter):
         return Batch(up=out["up"], q=out["q"], bias=out["bias"] if self.has_bias else None,
                      flags=out["flags"].astype(np.uint32))
 
-    def fuse_records(self, src: np.ndarray, out: np.ndarray, t_last: int) -> tuple[int, int]:
+    def fuse_records(self, src: np.ndarray, out: np.ndarray, t_last: int, before: int = -1) -> tuple[int, int]:
         """Fuse CALIBRATED records src into ATTITUDE records out (as long), t_last the time before src[0] (ns);
-        (index of the last accepted sample or -1, its time or t_last)."""
+        (index of the last accepted sample or -1, its time or t_last). Given the calibration id before src
+        (before >= 0), records that hold a start are left to the caller: (NOT_FUSED, t_last)."""
         n = len(src)
         # One sample, as live at 1 kHz: the filter's own scratch records, no allocation.
         inp, res = (self._in, self._out) if n == 1 else (np.empty(n, dtype=SAMPLE), np.empty(n, dtype=OUTPUT))
         last, t = type(self)._records(self._s, self._flat, self._fresh, self._p, src, inp, res, out, self._counts,
-                                      t_last)
-        if n:
+                                      t_last, before)
+        if n and last != NOT_FUSED:
             self._keep(None if n == 1 else res[-1])
         return last, t
 
-    def _keep(self, o=None) -> int:
-        """The outputs of the last sample (an OUTPUT record; default: update()'s) as the filter's up, quaternion
-        and bias; its flags."""
+    def _keep(self, o=None) -> None:
+        """The outputs of the last sample (an OUTPUT record; default: update()'s, in _out) become the filter's up,
+        quaternion and bias: read from _out when asked (a live message does not ask)."""
         if o is not None:
             self._out[0] = o
-        v = self._out_flat.tolist()  # one call: a record's fields one by one cost more than a batch's step
-        self._up, self._q = (v[0], v[1], v[2]), (v[3], v[4], v[5], v[6])
-        if self.has_bias:
-            self._bias = (v[7], v[8], v[9])
-        return int(v[10])
+        self._stale = True
+
+    def _outputs(self) -> tuple:
+        """(up, quaternion, bias) of the last sample."""
+        if self._stale:
+            v = self._out_flat.tolist()  # one call: a record's fields one by one cost more than a batch's step
+            self._kept = ((v[0], v[1], v[2]), (v[3], v[4], v[5], v[6]), (v[7], v[8], v[9]) if self.has_bias else None)
+            self._stale = False
+        return self._kept

@@ -115,8 +115,8 @@ def _loop(s, flat, fresh, p, inp, out, counts):
 
 
 @kernel
-def _records(s, flat, fresh, p, src, inp, res, out, counts, t_last):
-    return driver.records(_init, _step, _output, s, flat, fresh, p, src, inp, res, out, counts, False, t_last)
+def _records(s, flat, fresh, p, src, inp, res, out, counts, t_last, before):
+    return driver.records(_init, _step, _output, s, flat, fresh, p, src, inp, res, out, counts, False, t_last, before)
 
 
 @register

@@ -195,8 +195,8 @@ def _loop(s, flat, fresh, p, inp, out, counts):
 
 
 @kernel
-def _records(s, flat, fresh, p, src, inp, res, out, counts, t_last):
-    return driver.records(_init, _step, _output, s, flat, fresh, p, src, inp, res, out, counts, False, t_last)
+def _records(s, flat, fresh, p, src, inp, res, out, counts, t_last, before):
+    return driver.records(_init, _step, _output, s, flat, fresh, p, src, inp, res, out, counts, False, t_last, before)
 
 
 @kernel
@@ -205,8 +205,8 @@ def _loop_with_bias(s, flat, fresh, p, inp, out, counts):
 
 
 @kernel
-def _records_with_bias(s, flat, fresh, p, src, inp, res, out, counts, t_last):
-    return driver.records(_init, _step, _output, s, flat, fresh, p, src, inp, res, out, counts, True, t_last)
+def _records_with_bias(s, flat, fresh, p, src, inp, res, out, counts, t_last, before):
+    return driver.records(_init, _step, _output, s, flat, fresh, p, src, inp, res, out, counts, True, t_last, before)
 
 
 @register
