@@ -1,10 +1,11 @@
 """The figures of one window's rest test (stillness.assess), compiled: with numpy, a window of 1000 samples
 took 310 µs, which the bias tracker pays ten times a window in the live stream's thread (at 1 kHz, the
-samples behind it waited); here it takes a few µs."""
+samples behind it waited); here 35 µs, most of it the Python around the call."""
 
 import math
 
 import numba
+import numpy as np
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -13,37 +14,23 @@ def window_figures(t, acc_g, gyro_dps, gyro_std, acc_std):
     its least-squares trend in t (g); (smallest |acc|, largest |acc| g, turn of the acc direction deg,
     duration s) of t (n,) s, acc_g (n, 3), gyro_dps (n, k). A NaN anywhere gives NaN figures."""
     n = t.shape[0]
-    t_mean = 0.0
-    for i in range(n):
-        t_mean += t[i]
-    t_mean /= n
-    stt = 0.0
-    for i in range(n):
-        stt += (t[i] - t_mean) ** 2
+    t_mean = _mean(t)
+    stt = _sum_sq(t, t_mean)
     for j in range(gyro_dps.shape[1]):
         gyro_std[j] = _std(gyro_dps[:, j])
     mean = [0.0, 0.0, 0.0]
     slope = [0.0, 0.0, 0.0]
+    residual = np.empty(n)  # of one axis about its trend
     for j in range(3):
         x = acc_g[:, j]
-        m = 0.0
-        for i in range(n):
-            m += x[i]
-        m /= n
-        mean[j] = m
+        m = mean[j] = _mean(x)
         s = 0.0
         for i in range(n):
             s += (t[i] - t_mean) * (x[i] - m)
-        b = s / stt if stt > 0 else 0.0
-        slope[j] = b
-        r_mean = 0.0  # the residual about the trend, (x - m) - (t - t_mean) * b, has a mean of about 0
+        b = slope[j] = s / stt if stt > 0 else 0.0
         for i in range(n):
-            r_mean += (x[i] - m) - (t[i] - t_mean) * b
-        r_mean /= n
-        v = 0.0
-        for i in range(n):
-            v += ((x[i] - m) - (t[i] - t_mean) * b - r_mean) ** 2
-        acc_std[j] = math.sqrt(v / n)
+            residual[i] = (x[i] - m) - (t[i] - t_mean) * b
+        acc_std[j] = _std(residual)
     lo, hi = math.inf, -math.inf
     for i in range(n):
         a = math.sqrt(acc_g[i, 0] ** 2 + acc_g[i, 1] ** 2 + acc_g[i, 2] ** 2)
@@ -62,14 +49,24 @@ def window_figures(t, acc_g, gyro_dps, gyro_std, acc_std):
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
+def _mean(x):
+    """Mean of x (n,)."""
+    m = 0.0
+    for i in range(x.shape[0]):
+        m += x[i]
+    return m / x.shape[0]
+
+
+@numba.njit(cache=True, error_model="numpy", inline="always")
+def _sum_sq(x, m):
+    """Sum of (x - m)² over x (n,)."""
+    v = 0.0
+    for i in range(x.shape[0]):
+        v += (x[i] - m) ** 2
+    return v
+
+
+@numba.njit(cache=True, error_model="numpy", inline="always")
 def _std(x):
     """Standard deviation of x (n,), as numpy's (two passes, ddof 0)."""
-    n = x.shape[0]
-    m = 0.0
-    for i in range(n):
-        m += x[i]
-    m /= n
-    v = 0.0
-    for i in range(n):
-        v += (x[i] - m) ** 2
-    return math.sqrt(v / n)
+    return math.sqrt(_sum_sq(x, _mean(x)) / x.shape[0])
