@@ -402,6 +402,7 @@ def main(argv: list[str] | None = None) -> int:
         args.side_by_side = build.algorithms
         chains.append((f"pipeline[{args.side_by_side}]", build))
     chains.append(("bare", bare_commands))
+
     def wanted(some):
         return [(name, build) for name, build in some if args.only is None or name.startswith(args.only)]
 

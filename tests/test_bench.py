@@ -11,6 +11,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bench"))
 
+import latency  # noqa: E402
 import zenoh_hop  # noqa: E402
 
 
@@ -20,6 +21,18 @@ def test_hop_payload_round_trip_and_bad_size():
     assert np.array_equal(zenoh_hop.decode(records.tobytes()), records)
     with pytest.raises(ValueError):
         zenoh_hop.decode(b"\0" * 15)  # not a whole number of 16-byte records
+
+
+def test_rounds_are_pooled_and_seq_counted_per_round():
+    # Each round's source starts its seq again: a loss is a hole within a round, not the overlap of two.
+    first = (np.arange(100), np.full(100, 1_000_000), {"source": 0.01, "relay": 0.02}, 1.0)
+    second = (np.delete(np.arange(100), [50, 51]), np.full(98, 3_000_000), {"source": 0.03, "relay": 0.04}, 1.0)
+    r = latency.Result.of("bare", [first, second])
+    assert (r.samples, r.lost) == (198, 2)
+    assert r.p50_ms == pytest.approx(1.0) and r.max_ms == pytest.approx(3.0)
+    assert r.cpu_us == pytest.approx(0.1 / 198 * 1e6)
+    assert r.stages["relay"] == pytest.approx((0.06 / 198 * 1e6, 0.03))  # us a sample, share of a core
+    assert latency.Result.of("bare", [first, "no data within 30 s"]).error == "no data within 30 s"
 
 
 def test_latency_bench_short_run_plain_and_secure():

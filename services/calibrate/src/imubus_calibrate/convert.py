@@ -151,13 +151,12 @@ class Conversion:
         raw = np.require(raw, dtype=messages.RAW, requirements=["C"]).view()
         raw.flags.writeable = False
         out = messages.empty(messages.Kind.CALIBRATED, len(raw))
-        bias = None if bias_rad_s is None else np.asarray(bias_rad_s, dtype=float) * self._gyro_axes
+        bias = self._no_bias if bias_rad_s is None else np.asarray(bias_rad_s, dtype=float) * self._gyro_axes
         params = self._params
         if calibration_id is not None:
             params = params.copy()
             params["calibration_id"] = calibration_id
-        return out, calibrate_rows(params, self._z_absent | extra_flags, self._no_bias if bias is None else bias,
-                                   raw, out)
+        return out, calibrate_rows(params, self._z_absent | extra_flags, bias, raw, out)
 
     def fill(self, raw: np.ndarray, out: np.ndarray, extra_flags: int = 0) -> int:
         """calibrate() of the read-only RAW records of a payload (codec.view) into CALIBRATED records out, in
