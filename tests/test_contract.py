@@ -213,3 +213,11 @@ def test_status_latency_covers_every_sample_of_batches_of_one_and_of_many(monkey
     latency = svc.status()["latency_ms"]
     assert latency["n"] == 4 and latency["p50"] == pytest.approx(2.5)  # 1, 2, 3 and 4 ms
     assert "latency_ms" not in svc.status()  # each report covers the batches since the one before
+
+
+def test_a_payloads_first_fields_are_read_without_numpy():
+    batch = empty(Kind.ATTITUDE, 2)
+    batch["seq"], batch["t_sensor_ns"], batch["t_host_ns"], batch["flags"] = [7, 8], [-5, 6], [2**62, 1], [3, 4]
+    payload = codec.encode(Kind.ATTITUDE, batch)
+    assert codec.first_fields(payload) == (7, -5, 2**62, 3)
+    assert codec.first_seq_and_flags(payload) == (7, 3)

@@ -10,6 +10,9 @@ MAGIC = b"IMUB"
 VERSION = 1
 _HEAD = struct.Struct("<4sBBHI")  # magic, version, kind, record size, record count
 HEADER_SIZE = _HEAD.size
+# The fields every kind's records begin with: seq, t_sensor_ns, t_host_ns, flags (messages._HEADER).
+_FIRST = struct.Struct("<QqqI")
+_SEQ_FLAGS = struct.Struct("<Q16xI")
 # A payload no receiver accepts: larger ones are refused unread (a batch of a few seconds at kHz
 # rates is far below; one huge payload must not stall a stage for seconds).
 MAX_RECORDS = 65_536
@@ -105,6 +108,17 @@ def view(payload: bytes, expected: Kind | None = None) -> tuple[Kind, np.ndarray
     buf = memoryview(payload).cast("B")
     kind, dtype, count = _check(buf, expected)
     return kind, np.frombuffer(payload, dtype=dtype, offset=HEADER_SIZE)
+
+
+def first_fields(payload: bytes | bytearray) -> tuple[int, int, int, int]:
+    """(seq, t_sensor_ns, t_host_ns, flags) of a checked payload's first record, read without numpy: what a
+    stage needs of a message of one sample, for less than a record view costs."""
+    return _FIRST.unpack_from(payload, HEADER_SIZE)
+
+
+def first_seq_and_flags(payload: bytes | bytearray) -> tuple[int, int]:
+    """(seq, flags) of a checked payload's first record (see first_fields)."""
+    return _SEQ_FLAGS.unpack_from(payload, HEADER_SIZE)
 
 
 def decode_many(payloads: list, expected: Kind) -> tuple[np.ndarray, list[str]]:

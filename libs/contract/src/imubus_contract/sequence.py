@@ -68,14 +68,20 @@ class SeqWatch:
             return not int(flags[0]) & RESTART
         return bool((np.diff(seq.astype(np.int64)) == 1).all()) and not np.bitwise_or.reduce(flags) & RESTART
 
+    def follows(self, seq: int, flags: int) -> bool:
+        """Whether one sample (its seq and flags) goes on by one from the last seen, without RESTART: then it
+        is seen, with nothing to flag. A sample that does not is left for follow() (a sample a message: the
+        usual case in a few steps)."""
+        if self.last is None or seq != self.last + 1 or flags & RESTART:
+            return False
+        self.last = seq
+        return True
+
     def follow(self, batch: np.ndarray) -> Seen:
         """observe() a decoded batch and flag what it showed (GAP after a hole, RESTART where seq went
         back unannounced), so that this stage and the later ones act on it."""
-        if len(batch) == 1 and self.last is not None:  # a sample a message: the usual case in a few steps
-            seq, flags = int(batch["seq"][0]), int(batch["flags"][0])
-            if seq == self.last + 1 and not flags & RESTART:
-                self.last = seq
-                return _ONE_IN_ORDER
+        if len(batch) == 1 and self.follows(int(batch["seq"][0]), int(batch["flags"][0])):
+            return _ONE_IN_ORDER
         seen = self.observe(batch["seq"], batch["flags"])
         if seen.in_order:
             return seen

@@ -216,11 +216,15 @@ class Service:
         if seen.restarts:
             self.count("input_restarts", seen.restarts)
 
-    def observe_latency(self, t_host_ns: np.ndarray) -> None:
-        """Record end-to-end latency from the samples' host receive times (ns) to now; ms in the status."""
+    def observe_latency(self, t_host_ns: np.ndarray | int) -> None:
+        """Record end-to-end latency from the samples' host receive times (ns; an int for one) to now; ms in the
+        status."""
         # Their own copy (an int for one sample), not a view that keeps the whole message alive until the
         # next report: a message's memory is then used again by the next, still in the caches.
-        times = int(t_host_ns[0]) if len(t_host_ns) == 1 else np.array(t_host_ns, dtype=np.int64)
+        if isinstance(t_host_ns, int):
+            times = t_host_ns
+        else:
+            times = int(t_host_ns[0]) if len(t_host_ns) == 1 else np.array(t_host_ns, dtype=np.int64)
         with self._lock:
             self._latency.append((time.time_ns(), times))
 

@@ -97,7 +97,9 @@ class LiveCalibration:
                 non_finite, i, why = self.conversion.fill_and_track(raw, out, extra, self.tracker)
             else:
                 non_finite = self.conversion.fill(raw, out, extra_flags=extra)
-            self.svc.count_seen(self.seqs.follow(out))  # the flags come with the records: flagged in out
+            # The flags come with the records: flagged in out. One sample that goes on is told from its payload.
+            if len(out) != 1 or not self.seqs.follows(*codec.first_seq_and_flags(payload)):
+                self.svc.count_seen(self.seqs.follow(out))
             if non_finite:
                 self.svc.drop("non_finite", f"{non_finite} sample(s) with non-finite values", non_finite)
                 kept = out[finite_rows(out)]
@@ -309,13 +311,14 @@ def run(args: argparse.Namespace, profile: Profile, still: StillLimits, calibrat
             try:
                 svc.count("samples_in", len(raw))
                 payload, out = cal.process(raw)
-                if len(out):
+                n = len(out)
+                if n:
                     if not started:
                         out["flags"][0] |= messages.RESTART  # this stream begins here (out is a view of payload)
                         started = True
                     pub.put(payload)
-                    svc.count("samples_out", len(out))
-                    svc.observe_latency(out["t_host_ns"])
+                    svc.count("samples_out", n)
+                    svc.observe_latency(codec.first_fields(payload)[2] if n == 1 else out["t_host_ns"])
             except Exception as e:  # keep serving; the failure is counted and logged
                 svc.drop("internal", f"{type(e).__name__}: {e}", len(raw))
 

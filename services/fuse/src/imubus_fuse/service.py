@@ -271,14 +271,17 @@ def serve(args, filters: list[Filter]) -> int:
                 if closed:
                     return
                 try:
-                    _, batch = codec.decode(codec.payload_of(sample), expected=Kind.CALIBRATED)
+                    payload = codec.payload_of(sample)
+                    _, batch = codec.decode(payload, expected=Kind.CALIBRATED)
                 except CodecError as e:
                     svc.drop("decode", str(e))
                     return
                 if len(batch) == 0:
                     svc.count("empty_batches")
                     return
-                svc.count_seen(seqs.follow(batch))
+                # One sample that goes on is told from its payload at once.
+                if len(batch) != 1 or not seqs.follows(*codec.first_seq_and_flags(payload)):
+                    svc.count_seen(seqs.follow(batch))
                 if alone is not None:
                     alone.fuse(batch)
                     return
