@@ -104,7 +104,7 @@ class Window:
 
 def assess(t, acc_g, gyro_dps, limits: StillLimits, names=None) -> Window:
     """One window's rest test (t s (n,), acc g (n, 3), gyro deg/s (n, k)); names label the gyro channels."""
-    # Contiguous float64 arrays: the one layout the figures are compiled for (a copy of a few kB at most).
+    # Contiguous float64 arrays: the one layout the figures are compiled for (a copy: 48 kB for 1 s at 1 kHz).
     t = np.ascontiguousarray(t, dtype=float)
     acc_g, gyro_dps = np.ascontiguousarray(acc_g, dtype=float), np.ascontiguousarray(gyro_dps, dtype=float)
     if not len(t) or acc_g.shape != (len(t), 3) or gyro_dps.ndim != 2 or len(gyro_dps) != len(t):
