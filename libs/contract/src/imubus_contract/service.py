@@ -139,8 +139,9 @@ class Service:
         self.stop_event = threading.Event()
         self.session: zenoh.Session | None = None
         self._lock = threading.Lock()
-        # (arrival ns, the batch's t_host_ns): turned into latencies only when a status is published.
-        self._latency: deque[tuple[int, np.ndarray]] = deque(maxlen=_LATENCY_BATCHES)
+        # Latencies (ns) since the last status: of batches of one sample, and arrays of the others' samples.
+        self._latency: deque[int] = deque(maxlen=_LATENCY_BATCHES)
+        self._latency_batches: deque[np.ndarray] = deque(maxlen=_LATENCY_BATCHES)
         self._last_logged: dict[str, float] = {}
         self._started = time.monotonic()
         self._prev = (self._started, Counter())
@@ -219,20 +220,25 @@ class Service:
     def observe_latency(self, t_host_ns: np.ndarray | int) -> None:
         """Record end-to-end latency from the samples' host receive times (ns; an int for one) to now; ms in the
         status."""
-        # Their own copy (an int for one sample), not a view that keeps the whole message alive until the
-        # next report: a message's memory is then used again by the next, still in the caches.
-        if isinstance(t_host_ns, int):
-            times = t_host_ns
+        now = time.time_ns()
+        # An int for one sample, not a view that would keep the whole message alive until the next report (a
+        # message's memory is then used again by the next, still in the caches).
+        if isinstance(t_host_ns, int) or len(t_host_ns) == 1:
+            latency = now - int(t_host_ns if isinstance(t_host_ns, int) else t_host_ns[0])
+            with self._lock:
+                self._latency.append(latency)
         else:
-            times = int(t_host_ns[0]) if len(t_host_ns) == 1 else np.array(t_host_ns, dtype=np.int64)
-        with self._lock:
-            self._latency.append((time.time_ns(), times))
+            latencies = now - np.asarray(t_host_ns, dtype=np.int64)
+            with self._lock:
+                self._latency_batches.append(latencies)
 
     def status(self) -> dict:
         """The current status report as a dict."""
         with self._lock:
-            batches = list(self._latency)
+            ones, batches = np.fromiter(self._latency, dtype=np.int64, count=len(self._latency)), list(
+                self._latency_batches)
             self._latency.clear()
+            self._latency_batches.clear()
             counters = dict(self.counters)
         now, (then, before) = time.monotonic(), self._prev
         self._prev = (now, Counter(counters))
@@ -244,13 +250,12 @@ class Service:
             "uptime_s": round(time.monotonic() - self._started, 3), "time_ns": time.time_ns(),
             "counters": counters, "rates_hz": rates, "detail": detail,
         }
-        # One numpy call over the batches of one sample, not one each: this thread holds the GIL meanwhile, and
-        # the stream's waits for it (a report of 1000 such batches took 1.6 ms, 0.5 ms now).
-        ones = np.array([b for b in batches if type(b[1]) is int], dtype=np.int64).reshape(-1, 2)
-        lat = np.concatenate([ones[:, 0] - ones[:, 1]] + [a - t for a, t in batches if type(t) is not int]) / 1e6
+        # A few numpy calls for all the batches, not one each: this thread holds the GIL meanwhile, and the
+        # stream's waits for it (a report of 1000 batches of one sample took 1.6 ms, 0.4 ms now).
+        lat = np.concatenate([ones, *batches]) / 1e6
         if lat.size:
-            report["latency_ms"] = {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
-                                    "n": int(lat.size)}
+            p50, p99 = np.percentile(lat, [50, 99]).tolist()
+            report["latency_ms"] = {"p50": p50, "p99": p99, "n": int(lat.size)}
         return report
 
     def _publish_status(self) -> None:
