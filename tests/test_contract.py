@@ -1,11 +1,12 @@
 """The wire contract: key expressions, codec round trips, malformed payloads, frame conventions."""
 
+import argparse
 import json
 
 import numpy as np
 import pytest
 
-from imubus_contract import codec, frames, keys, messages
+from imubus_contract import codec, frames, keys, messages, service
 from imubus_contract.messages import DTYPES, Kind, empty
 
 
@@ -199,10 +200,6 @@ def test_status_reports_signed_by_a_key_are_told_from_forged_ones():
 
 
 def test_status_latency_covers_every_sample_of_batches_of_one_and_of_many(monkeypatch):
-    import argparse
-
-    from imubus_contract import service
-
     svc = service.Service("x", argparse.Namespace(device="d", log_level="WARNING", duration=None, status_period=1.0))
     monkeypatch.setattr(service.time, "time_ns", lambda: 10_000_000)
     one, many = empty(Kind.CALIBRATED, 1), empty(Kind.CALIBRATED, 3)

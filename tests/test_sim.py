@@ -188,7 +188,7 @@ def test_simulator_is_deterministic_and_independent_of_batching():
 
 def test_samples_computed_ahead_in_a_thread_are_the_same():
     stop = threading.Event()
-    ahead = Simulator(rate_hz=1000.0, seed=9)
+    ahead = Simulator(rate_hz=100.0, seed=9)  # blocks of 400 samples computed ahead
     thread = ahead.compute_ahead(stop)
     try:
         got = [ahead.next_batch(n, 0)[0] for n in (1, 700, 1, 1500, 3)]  # within, across and beyond blocks
@@ -196,7 +196,7 @@ def test_samples_computed_ahead_in_a_thread_are_the_same():
         stop.set()
         thread.join(5)
     assert not thread.is_alive()
-    expected, _ = Simulator(rate_hz=1000.0, seed=9).next_batch(2205, 0)
+    expected, _ = Simulator(rate_hz=100.0, seed=9).next_batch(2205, 0)
     assert np.array_equal(np.concatenate(got), expected)
 
 
