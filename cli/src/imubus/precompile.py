@@ -25,22 +25,16 @@ def run(args: argparse.Namespace) -> int:
     stopping.release()  # offline work: Ctrl-C interrupts it
     # Imported here: the other commands need none of this.
     from imubus_calibrate import service as calibrate_service
-    from imubus_calibrate.bias import BiasTracker
     from imubus_calibrate.convert import Conversion
     from imubus_calibrate.profiles import load_profile
     from imubus_calibrate.stillness import StillLimits
-    from imubus_contract import messages
     from imubus_fuse import filters
     from imubus_fuse.service import warm
 
-    def conversion():
-        Conversion(load_profile("acc_gyro")).calibrate_batch(messages.empty(messages.Kind.RAW, 1))
-
-    def live():
+    def calibrate():
         calibrate_service.warm(Conversion(load_profile("acc_gyro")), StillLimits())
 
-    steps = [("calibrate: conversion", conversion), ("calibrate: bias tracking", BiasTracker),
-             ("calibrate: live messages and rest test", live)]
+    steps = [("calibrate: conversion, bias tracking and rest test", calibrate)]
     steps += [(f"fuse: {name}", lambda name=name: warm(filters.create(name))) for name in filters.names()]
     started = time.monotonic()
     for k, (what, step) in enumerate(steps, 1):

@@ -221,22 +221,23 @@ class Service:
         """Record end-to-end latency from the samples' host receive times (ns; an int for one) to now; ms in the
         status."""
         now = time.time_ns()
+        if not isinstance(t_host_ns, int):
+            if len(t_host_ns) != 1:
+                latencies = now - np.asarray(t_host_ns, dtype=np.int64)
+                with self._lock:
+                    self._latency_batches.append(latencies)
+                return
+            t_host_ns = int(t_host_ns[0])
         # An int for one sample, not a view that would keep the whole message alive until the next report (a
         # message's memory is then used again by the next, still in the caches).
-        if isinstance(t_host_ns, int) or len(t_host_ns) == 1:
-            latency = now - int(t_host_ns if isinstance(t_host_ns, int) else t_host_ns[0])
-            with self._lock:
-                self._latency.append(latency)
-        else:
-            latencies = now - np.asarray(t_host_ns, dtype=np.int64)
-            with self._lock:
-                self._latency_batches.append(latencies)
+        with self._lock:
+            self._latency.append(now - t_host_ns)
 
     def status(self) -> dict:
         """The current status report as a dict."""
         with self._lock:
-            ones, batches = np.fromiter(self._latency, dtype=np.int64, count=len(self._latency)), list(
-                self._latency_batches)
+            ones = np.fromiter(self._latency, dtype=np.int64, count=len(self._latency))
+            batches = list(self._latency_batches)
             self._latency.clear()
             self._latency_batches.clear()
             counters = dict(self.counters)
