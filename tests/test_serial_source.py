@@ -495,7 +495,9 @@ def test_a_device_without_a_clock_flushing_more_than_its_stall_stays_on_the_wall
     assert 0 <= counters["timeline_burst"] - np.count_nonzero(records["flags"] & GAP) <= 1
     first = np.cumsum(sizes) - sizes
     live = np.concatenate([np.arange(i, i + n) for i, n in zip(first, sizes) if n <= 10])
-    assert lag[live].max() < 250e6  # where a burst piled on would be 10 s late
+    # A burst piled on would put them 10 s late; 1 s leaves room for the hiccups of a loaded 2-core host
+    # (a live read has been seen 0.27 s late while the other rigs drained their flushes).
+    assert lag[live].max() < 1e9, f"slowest live lags (ms): {np.sort(lag[live])[-5:] // 1e6}"
     rig.stop()
 
 
