@@ -31,22 +31,19 @@ def pieces(n: int):
     conversion = Conversion(load_profile("acc_gyro"))
     tracker = BiasTracker()
     raw_payloads = [codec.encode(Kind.RAW, raw[i:i + 1]) for i in range(n)]
-    raw_views = [codec.view(p)[1] for p in raw_payloads]
     calibrated = [conversion.calibrate(raw[i:i + 1])[0] for i in range(n)]
     cal_payloads = [codec.encode(Kind.CALIBRATED, c) for c in calibrated]
     runner = attitude.Runner(filters.create("inertial"))
 
-    def convert_and_track(i):  # as the live service calls them: one compiled call, resumed where it stops
-        _, out = codec.new_payload(Kind.CALIBRATED, 1)
-        _, at, why = conversion.fill_and_track(raw_views[i], out, 0, tracker)
-        tracker.resume(out, at, why)
+    def convert_and_track(i):  # as the live service calls it: payload to payload, no array made
+        conversion.fill_and_track(raw_payloads[i], codec.new_payload(Kind.CALIBRATED, 1), 0, tracker)
 
     def fuse(i):
-        _, out = codec.new_payload(Kind.ATTITUDE, 1)
-        runner.fuse(calibrated[i], out)
+        runner.fuse(calibrated[i], codec.view(codec.new_payload(Kind.ATTITUDE, 1))[1])
 
     return [
         ("call", lambda i: None),
+        ("check RAW", lambda i: codec.check(raw_payloads[i], Kind.RAW)),
         ("view RAW", lambda i: codec.view(raw_payloads[i], expected=Kind.RAW)),
         ("convert + bias tracker", convert_and_track),
         ("decode CALIBRATED", lambda i: codec.decode(cal_payloads[i], expected=Kind.CALIBRATED)),

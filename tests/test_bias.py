@@ -118,7 +118,7 @@ def test_the_live_service_tracks_message_by_message_as_the_offline_tracker():
     svc = SimpleNamespace(log=logging.getLogger("test_bias"), device="live0", detail=None,
                           count=lambda *a: None, drop=lambda *a: None, count_seen=lambda *a: None)
     live = LiveCalibration(svc, load_profile("acc_gyro"), StillLimits(), measure=False, bias=params)
-    got = np.concatenate([live.process(codec.view(codec.encode(messages.Kind.RAW, raw[i:i + 1]))[1])[1]
+    got = np.concatenate([codec.view(live.process(codec.encode(messages.Kind.RAW, raw[i:i + 1]), 1)[0])[1]
                           for i in range(len(raw))])
     conversion = Conversion(load_profile("acc_gyro"))
     expected = conversion.calibrate_batch(raw, extra_flags=messages.ZERO_RATE_UNCALIBRATED)

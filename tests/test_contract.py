@@ -216,5 +216,11 @@ def test_a_payloads_first_fields_are_read_without_numpy():
     batch = empty(Kind.ATTITUDE, 2)
     batch["seq"], batch["t_sensor_ns"], batch["t_host_ns"], batch["flags"] = [7, 8], [-5, 6], [2**62, 1], [3, 4]
     payload = codec.encode(Kind.ATTITUDE, batch)
-    assert codec.first_fields(payload) == (7, -5, 2**62, 3)
     assert codec.first_seq_and_flags(payload) == (7, 3)
+    assert codec.count(payload) == 2 and codec.count(batch) == 2 and codec.check(payload, Kind.ATTITUDE) == 2
+    one = codec.encode(Kind.ATTITUDE, batch[:1])
+    assert type(codec.t_host_ns(one)) is int and codec.t_host_ns(one) == 2**62
+    np.testing.assert_array_equal(codec.t_host_ns(payload), [2**62, 1])
+    np.testing.assert_array_equal(codec.t_host_ns(batch), [2**62, 1])
+    with pytest.raises(codec.CodecError, match="CALIBRATED"):
+        codec.check(payload, Kind.CALIBRATED)

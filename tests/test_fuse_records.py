@@ -43,15 +43,13 @@ def _stream(kind: str, n=900, rate=300.0) -> np.ndarray:
     return b
 
 
-def _messages(stream: np.ndarray, rng) -> list[np.ndarray]:
-    """The stream cut into messages of 1 to 17 samples, half of them read-only (as decoded)."""
+def _messages(stream: np.ndarray, rng) -> list[np.ndarray | bytes]:
+    """The stream cut into messages of 1 to 17 samples, half of them payloads (as the live service fuses them)."""
     parts, i = [], 0
     while i < len(stream):
         part = stream[i:i + int(rng.choice([1, 1, 1, 2, 5, 17]))]
-        if rng.random() < 0.5:
-            part = np.frombuffer(part.tobytes(), dtype=part.dtype)
-        parts.append(part)
         i += len(part)
+        parts.append(codec.encode(messages.Kind.CALIBRATED, part) if rng.random() < 0.5 else part)
     return parts
 
 
@@ -62,9 +60,14 @@ def test_fuse_equals_run_and_records_message_by_message(name, kind):
     arrays, live = attitude.Runner(filters.create(name)), attitude.Runner(filters.create(name))
     expected, got = [], []
     for m in _messages(stream, np.random.default_rng(3)):
-        result = arrays.run(m["t_sensor_ns"], m["gyro"], m["acc"], m["flags"], m["calibration_id"])
-        expected.append(attitude.records(result, m))
-        got.append(live.fuse(m))
+        records = m if isinstance(m, np.ndarray) else codec.decode(m)[1]
+        result = arrays.run(records["t_sensor_ns"], records["gyro"], records["acc"], records["flags"],
+                            records["calibration_id"])
+        expected.append(attitude.records(result, records))
+        if isinstance(m, np.ndarray):
+            got.append(live.fuse(m))
+        else:  # into an ATTITUDE payload
+            got.append(codec.view(live.fuse(m, codec.new_payload(messages.Kind.ATTITUDE, len(records))))[1])
     assert np.concatenate(got).tobytes() == np.concatenate(expected).tobytes()
     assert (live.restarts, live.stream_restarts) == (arrays.restarts, arrays.stream_restarts)
     assert live.filter.rejected == arrays.filter.rejected
@@ -90,7 +93,7 @@ def test_a_batch_larger_than_a_payload_is_published_in_parts(monkeypatch):
     svc.session = argparse.Namespace(declare_publisher=lambda *a, **k: publisher)
     pipeline = service.Pipeline(svc, filters.create("inertial"), None, 10)
     batch = _stream("restarts")
-    pipeline.fuse(batch)
+    pipeline.fuse(codec.encode(messages.Kind.CALIBRATED, batch), len(batch))  # as a payload
     parts = [codec.decode(bytes(p), expected=messages.Kind.ATTITUDE)[1] for p in sent]
     assert [len(p) for p in parts] == [400, 400, 100]
     expected = attitude.Runner(filters.create("inertial")).fuse(batch)

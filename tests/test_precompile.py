@@ -25,11 +25,14 @@ START = textwrap.dedent("""
         cal = LiveCalibration(svc, load_profile("acc_gyro"), StillLimits(), measure=False)
         raw = messages.empty(messages.Kind.RAW, 10)
         raw["t_sensor_ns"] = np.arange(1, 11) * 1_000_000
-        _, out = cal.process(codec.view(codec.encode(messages.Kind.RAW, raw))[1])  # as a payload's records
+        out = codec.view(cal.process(codec.encode(messages.Kind.RAW, raw), len(raw))[0])[1]
         for name in filters.names():
             if not filters.get(name).offline_only:
                 f = filters.create(name)
                 warm(f)
+                runner, payload = attitude.Runner(f), codec.encode(messages.Kind.CALIBRATED, out)
+                for _ in range(2):  # the first message starts the filter, the next is the usual one
+                    runner.fuse(payload, codec.new_payload(messages.Kind.ATTITUDE, len(out)))
                 attitude.Runner(f).run(out["t_sensor_ns"], out["gyro"], out["acc"], out["flags"],
                                        out["calibration_id"])
     print(sorted({e.data["dispatcher"].py_func.__qualname__ for _, e in compiled.buffer}))

@@ -19,7 +19,7 @@ from imubus_calibrate.profiles import load_profile
 from imubus_calibrate.service import LiveCalibration
 from imubus_calibrate.stillness import StillLimits, WindowSplitter, assess
 from imubus_calibrate.zero_rate import ZeroRateMeter, rest_inputs
-from imubus_contract import messages
+from imubus_contract import codec, messages
 from imubus_contract.units import DEG, STANDARD_GRAVITY as G
 
 P = load_profile("acc_gyro")
@@ -138,7 +138,8 @@ def test_the_live_service_refuses_a_steady_rotation(tmp_path):
                           count=lambda *a, **k: None, drop=lambda *a, **k: None, count_seen=lambda *a: None)
     live = LiveCalibration(svc, P, StillLimits(), save_dir=tmp_path)
     t, counts = steady_then_rest()
-    live.process(raw_batch(t, counts))
+    raw = raw_batch(t, counts)
+    live.process(codec.encode(messages.Kind.RAW, raw), len(raw))
     assert live.zero_rate_state == "calibrated"
     assert live.meter.result.stats.t_start_s == pytest.approx(2.0)
     np.testing.assert_allclose(zero_error_dps(live.meter.zero), 0.0, atol=0.4)

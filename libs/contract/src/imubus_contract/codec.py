@@ -11,8 +11,9 @@ VERSION = 1
 _HEAD = struct.Struct("<4sBBHI")  # magic, version, kind, record size, record count
 HEADER_SIZE = _HEAD.size
 # The fields every kind's records begin with: seq, t_sensor_ns, t_host_ns, flags (messages._HEADER).
-_FIRST = struct.Struct("<QqqI")
+_T_HOST = struct.Struct("<16xq")
 _SEQ_FLAGS = struct.Struct("<Q16xI")
+_COUNT = struct.Struct("<8xI")
 # A payload no receiver accepts: larger ones are refused unread (a batch of a few seconds at kHz
 # rates is far below; one huge payload must not stall a stage for seconds).
 MAX_RECORDS = 65_536
@@ -49,15 +50,15 @@ def encode(kind: Kind, records: np.ndarray) -> bytes:
     return _HEAD.pack(MAGIC, VERSION, kind, dtype.itemsize, len(records)) + records.tobytes()
 
 
-def new_payload(kind: Kind, n: int) -> tuple[bytearray, np.ndarray]:
-    """A payload of n zeroed records of a kind, and a writable view of its records: filled in place, it is
-    sent as it is (a stage at a sample per message pays for every copy and every call)."""
+def new_payload(kind: Kind, n: int) -> bytearray:
+    """A payload of n zeroed records of a kind, filled in place (view() of it is writable) and sent as it is: a
+    stage at a sample per message pays for every copy and every call."""
     kind, dtype, most = _LAYOUT[kind] if kind in _LAYOUT else _LAYOUT[Kind(kind)]
     if n > most:
         raise ValueError(f"{n} {kind.name} records do not fit one payload (at most {most})")
     payload = bytearray(HEADER_SIZE + n * dtype.itemsize)
     _HEAD.pack_into(payload, 0, MAGIC, VERSION, kind, dtype.itemsize, n)
-    return payload, np.frombuffer(payload, dtype=dtype, offset=HEADER_SIZE)
+    return payload
 
 
 def encode_split(kind: Kind, records: np.ndarray) -> list[bytes]:
@@ -103,21 +104,34 @@ def decode(payload: bytes | bytearray | memoryview, expected: Kind | None = None
     return kind, np.frombuffer(bytearray(buf[HEADER_SIZE:]), dtype=dtype)
 
 
+def check(payload: bytes | bytearray, expected: Kind) -> int:
+    """The record count of a payload of the expected kind; CodecError for anything malformed. No array is made:
+    a stage whose compiled code reads the payload itself pays for each array made per message."""
+    return _check(payload, expected)[2]
+
+
 def view(payload: bytes, expected: Kind | None = None) -> tuple[Kind, np.ndarray]:
-    """decode() without the copy: the records are a read-only view of payload."""
+    """decode() without the copy: the records are a view of payload (read-only for bytes)."""
     buf = memoryview(payload).cast("B")
     kind, dtype, count = _check(buf, expected)
     return kind, np.frombuffer(payload, dtype=dtype, offset=HEADER_SIZE)
 
 
-def first_fields(payload: bytes | bytearray) -> tuple[int, int, int, int]:
-    """(seq, t_sensor_ns, t_host_ns, flags) of a checked payload's first record, read without numpy: what a
-    stage needs of a message of one sample, for less than a record view costs."""
-    return _FIRST.unpack_from(payload, HEADER_SIZE)
+def count(batch: np.ndarray | bytes | bytearray) -> int:
+    """How many records: an array's length, or a checked payload's count (read from its header)."""
+    return len(batch) if isinstance(batch, np.ndarray) else _COUNT.unpack_from(batch)[0]
+
+
+def t_host_ns(batch: np.ndarray | bytes | bytearray) -> int | np.ndarray:
+    """The host receive times (ns) of records, an array or a checked payload: an int for a payload of one,
+    read without numpy (what a stage needs of a message of one sample, for less than a record view costs)."""
+    if isinstance(batch, np.ndarray):
+        return batch["t_host_ns"]
+    return _T_HOST.unpack_from(batch, HEADER_SIZE)[0] if count(batch) == 1 else view(batch)[1]["t_host_ns"]
 
 
 def first_seq_and_flags(payload: bytes | bytearray) -> tuple[int, int]:
-    """(seq, flags) of a checked payload's first record (see first_fields)."""
+    """(seq, flags) of a checked payload's first record, read without numpy (see t_host_ns)."""
     return _SEQ_FLAGS.unpack_from(payload, HEADER_SIZE)
 
 

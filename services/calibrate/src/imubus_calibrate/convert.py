@@ -5,11 +5,12 @@ digital boards R = (counts - zero) / counts_per_unit.
 """
 
 import numpy as np
-from imubus_contract import messages
+from imubus_contract import codec, messages
 from imubus_contract.units import DEG, STANDARD_GRAVITY
 
 from .calibration import Calibration
-from .kernel import MAX_CHANNELS, PARAMS, calibrate_and_track, calibrate_rows
+from .bias_kernel import DONE
+from .kernel import MAX_CHANNELS, PARAMS, calibrate_payload, calibrate_rows
 from .profiles import AXES, Profile
 
 
@@ -163,10 +164,15 @@ class Conversion:
         place: the live path; how many samples are not finite."""
         return calibrate_rows(self._params, self._z_absent | extra_flags, self._no_bias, raw, out)
 
-    def fill_and_track(self, raw: np.ndarray, out: np.ndarray, extra_flags: int, tracker) -> tuple[int, int, int]:
-        """fill(), then the bias tracker (a BiasTracker) over out, in one compiled call: (non-finite samples, then
-        where and why the tracker stopped, for tracker.resume(); with non-finite samples, nothing was tracked)."""
-        return calibrate_and_track(self._params, self._z_absent | extra_flags, raw, out, *tracker.kernel_args)
+    def fill_and_track(self, raw_payload: bytes, payload: bytearray, extra_flags: int, tracker) -> int:
+        """fill() of a checked RAW payload's records into a CALIBRATED payload of as many (codec.new_payload), then
+        tracker.correct() over them (a BiasTracker), in one compiled call for the most part: how many samples are
+        not finite (with any, nothing is tracked: the caller drops them, then corrects what is left)."""
+        non_finite, i, why = calibrate_payload(self._params, self._z_absent | extra_flags, raw_payload, payload,
+                                               *tracker.kernel_args)
+        if not non_finite and why != DONE:  # a window to assess or a buffer to grow: Python's part
+            tracker.resume(codec.view(payload)[1], i, why)
+        return non_finite
 
 
 def _params(c: Conversion) -> np.ndarray:

@@ -7,6 +7,9 @@ call)."""
 import numba
 import numpy as np
 
+from imubus_contract.codec import HEADER_SIZE
+from imubus_contract.messages import CALIBRATED, RAW
+
 from .bias_kernel import track
 
 NOT_TRACKED = -1  # calibrate_and_track(): non-finite samples, the bias left for the caller to track
@@ -74,3 +77,13 @@ def calibrate_and_track(params, add_flags, raw, out, state, track_params, win, p
     gyro = out["gyro"]
     i, why = track(state, track_params, win, pend, out["t_sensor_ns"], 1e9, gyro, out["acc"], gyro, 0)
     return 0, i, why
+
+
+@numba.njit(cache=True, error_model="numpy")
+def calibrate_payload(params, add_flags, raw_payload, payload, state, track_params, win, pend):
+    """calibrate_and_track() of a checked RAW payload's records (bytes) into a CALIBRATED payload (a bytearray) of
+    as many: the records are viewed here, as an array made in Python for each message costs more than the
+    conversion (a structured view made and freed per message: 25 to 30 us a sample in a live stage)."""
+    raw = np.frombuffer(raw_payload, np.uint8)[HEADER_SIZE:].view(RAW)
+    out = np.frombuffer(payload, np.uint8)[HEADER_SIZE:].view(CALIBRATED)
+    return calibrate_and_track(params, add_flags, raw, out, state, track_params, win, pend)

@@ -83,37 +83,37 @@ class LiveCalibration:
         warm(self.conversion, still)
 
     # -- the stream ---------------------------------------------------------------------------------
-    def process(self, raw: np.ndarray) -> tuple[bytearray, np.ndarray]:
-        """A RAW batch (a payload's read-only records will do) -> the CALIBRATED payload to publish and a view
-        of its records (non-finite samples dropped); GAP and RESTART flag what the input's seq showed."""
+    def process(self, raw_payload: bytes, n: int) -> tuple[bytearray, int]:
+        """A RAW payload of n records (codec.check) -> the CALIBRATED payload to publish and its record count
+        (non-finite samples dropped); GAP and RESTART flag what the input's seq showed. At a sample per message
+        no array is made unless something is wrong: the compiled call reads and writes the payloads."""
         with self._lock:
             measuring = self.zero_rate_state == "measuring"
             if measuring:
-                self._measure(raw)
+                self._measure(codec.view(raw_payload)[1])
             extra = 0 if self._zero_measured() else messages.ZERO_RATE_UNCALIBRATED
-            payload, out = codec.new_payload(messages.Kind.CALIBRATED, len(raw))
+            payload = codec.new_payload(messages.Kind.CALIBRATED, n)
             tracking = self.tracker is not None and not measuring
             if tracking:  # the conversion and the bias tracker in one call, as a sample a message needs
-                non_finite, i, why = self.conversion.fill_and_track(raw, out, extra, self.tracker)
+                non_finite = self.conversion.fill_and_track(raw_payload, payload, extra, self.tracker)
             else:
-                non_finite = self.conversion.fill(raw, out, extra_flags=extra)
-            # The flags come with the records: flagged in out. One sample that goes on is told from its payload.
-            if len(out) != 1 or not self.seqs.follows(*codec.first_seq_and_flags(payload)):
-                self.svc.count_seen(self.seqs.follow(out))
+                non_finite = self.conversion.fill(codec.view(raw_payload)[1], codec.view(payload)[1], extra)
+            # The flags come with the records: flagged in payload. One sample that goes on is told from its header.
+            if n != 1 or not self.seqs.follows(*codec.first_seq_and_flags(payload)):
+                self.svc.count_seen(self.seqs.follow(codec.view(payload)[1]))
             if non_finite:
                 self.svc.drop("non_finite", f"{non_finite} sample(s) with non-finite values", non_finite)
+                out = codec.view(payload)[1]
                 kept = out[finite_rows(out)]
-                payload, out = codec.new_payload(messages.Kind.CALIBRATED, len(kept))
-                out[:] = kept
+                payload, n = codec.new_payload(messages.Kind.CALIBRATED, len(kept)), len(kept)
+                codec.view(payload)[1][:] = kept
+                if tracking:
+                    self.tracker.correct(codec.view(payload)[1])
             if tracking:
-                if non_finite:
-                    self.tracker.correct(out)
-                else:
-                    self.tracker.resume(out, i, why)
                 self._log_bias_state()
             elif self.tracker is not None:
-                out["gyro"] -= self.tracker.bias  # held while the zero rate is measured
-        return payload, out
+                codec.view(payload)[1]["gyro"] -= self.tracker.bias  # held while the zero rate is measured
+        return payload, n
 
     # -- zero rate ----------------------------------------------------------------------------------
     def request_zero_rate(self, start: bool = True) -> dict:
@@ -272,10 +272,10 @@ def warm(conversion: Conversion, still: StillLimits) -> None:
     """Load (or, without numba's cache, compile) what a live message runs, now rather than in the stream:
     the conversion with and without the bias tracker, and the rest test."""
     tracker = BiasTracker(limits=still)  # a throwaway one: no samples go in
-    _, raw = codec.view(codec.encode(messages.Kind.RAW, messages.empty(messages.Kind.RAW, 0)))
-    _, out = codec.new_payload(messages.Kind.CALIBRATED, 0)
-    conversion.fill(raw, out)
-    conversion.fill_and_track(raw, out, 0, tracker)
+    raw_payload, payload = codec.encode(messages.Kind.RAW, messages.empty(messages.Kind.RAW, 0)), \
+        codec.new_payload(messages.Kind.CALIBRATED, 0)
+    conversion.fill(codec.view(raw_payload)[1], codec.view(payload)[1])
+    conversion.fill_and_track(raw_payload, payload, 0, tracker)
     assess(np.arange(2.0), np.ones((2, 3)), np.zeros((2, 2)), still)
 
 
@@ -304,23 +304,23 @@ def run(args: argparse.Namespace, profile: Profile, still: StillLimits, calibrat
         def handle(sample: zenoh.Sample) -> None:
             nonlocal started
             try:
-                _, raw = codec.view(codec.payload_of(sample), expected=messages.Kind.RAW)
+                raw = codec.payload_of(sample)
+                n_in = codec.check(raw, messages.Kind.RAW)
             except codec.CodecError as e:
                 svc.drop("decode", str(e))
                 return
             try:
-                svc.count("samples_in", len(raw))
-                payload, out = cal.process(raw)
-                n = len(out)
+                svc.count("samples_in", n_in)
+                payload, n = cal.process(raw, n_in)
                 if n:
                     if not started:
-                        out["flags"][0] |= messages.RESTART  # this stream begins here (out is a view of payload)
+                        codec.view(payload)[1]["flags"][0] |= messages.RESTART  # this stream begins here
                         started = True
                     pub.put(payload)
                     svc.count("samples_out", n)
-                    svc.observe_latency(codec.first_fields(payload)[2] if n == 1 else out["t_host_ns"])
+                    svc.observe_latency(codec.t_host_ns(payload))
             except Exception as e:  # keep serving; the failure is counted and logged
-                svc.drop("internal", f"{type(e).__name__}: {e}", len(raw))
+                svc.drop("internal", f"{type(e).__name__}: {e}", n_in)
 
         def on_calibration(query: zenoh.Query) -> None:
             svc.count("queries_calibration")

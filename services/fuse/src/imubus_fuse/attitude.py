@@ -4,7 +4,7 @@ import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
-from imubus_contract import messages
+from imubus_contract import codec, messages
 from imubus_contract.messages import GYRO_Z_ABSENT, HAS_BIAS, INPUT_REJECTED, RESTART
 
 from .filters.base import SAMPLE, Filter
@@ -59,30 +59,35 @@ class Runner:
         parts = [self._segment(t[a:b], gyro[a:b], acc[a:b], flags[a:b]) for a, b in self._split(starts, n)]
         return Result(*(np.concatenate([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(Result)))
 
-    def fuse(self, batch: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        """run() on CALIBRATED records, as the live service gets them: their ATTITUDE records (records()'s),
-        filled into out (as many ATTITUDE records: a payload's, codec.new_payload) if given.
+    def fuse(self, batch, out=None):
+        """run() on CALIBRATED records as the live service gets them, an array or a checked payload (bytes): their
+        ATTITUDE records (records()'s), filled into out if given (as many, an array or a payload of them:
+        codec.new_payload).
 
-        A compiled filter takes the records and fills the ATTITUDE records in one call: at one sample
-        a message, the calls from Python cost more than the filter's arithmetic.
+        A compiled filter reads and fills the records in one call: at one sample a message, each call
+        from Python and each array made for it cost more than the filter's arithmetic.
         """
-        n = len(batch)
+        n = codec.count(batch)
         if out is None:
             out = messages.empty(messages.Kind.ATTITUDE, n)
         if not n:
             return out
         if self._t_last is not None and getattr(self.filter, "fuse_records", None) is not None:
-            # The usual message, without a start: the filter's one call checks that, then fuses it.
-            last, t = self.filter.fuse_records(batch, out, self._t_last, self._calibration)
+            # The usual message, without a start: the filter's one call checks that, then fuses it. (Two payloads
+            # or two arrays: a compiled filter is loaded for those two forms only.)
+            src, into = (batch, out) if isinstance(batch, np.ndarray) == isinstance(out, np.ndarray) else \
+                (as_array(batch), as_array(out))
+            last, t = self.filter.fuse_records(src, into, self._t_last, self._calibration)
             if last != NOT_FUSED:
                 self._t_last = t  # t_last itself if no sample was accepted
                 return out
-        starts = self._starts(batch["flags"], batch["calibration_id"])
+        src, into = as_array(batch), as_array(out)
+        starts = self._starts(src["flags"], src["calibration_id"])
         if not len(starts):
-            self._fuse(batch, out)
+            self._fuse(src, into)
         else:
             for a, b in self._split(starts, n):
-                self._fuse(batch[a:b], out[a:b])
+                self._fuse(src[a:b], into[a:b])
         return out
 
     def _starts(self, flags, ids) -> np.ndarray:
@@ -137,6 +142,14 @@ class Runner:
         if last >= 0:
             self._t_last = t[last]
         return Result(up=np.ascontiguousarray(out.up), q=np.ascontiguousarray(out.q), bias=bias, flags=flags)
+
+
+def as_array(batch):
+    """Records as an array: those of a payload viewed in place if it is writable (a bytearray), else copied, so
+    that a compiled filter always gets writable arrays (numba compiles again for read-only ones)."""
+    if isinstance(batch, np.ndarray):
+        return batch
+    return (codec.view if isinstance(batch, bytearray) else codec.decode)(batch)[1]
 
 
 @kernel

@@ -155,52 +155,57 @@ class Pipeline:
         try:
             batch = handoffs[0].batch if len(handoffs) == 1 else np.concatenate([h.batch for h in handoffs])
             if self.state == "running":
-                self._process(batch, len(handoffs))
+                self._process(batch, len(batch), len(handoffs))
             else:
                 self.svc.drop(f"{self.name}_disabled", f"{self.name} is disabled: {self.last_error}", len(batch))
         finally:
             for h in handoffs:
                 h.done()
 
-    def fuse(self, batch) -> None:
-        """Fuse a batch now, in the caller's thread, and count it (the one algorithm of a service)."""
+    def fuse(self, batch, n: int) -> None:
+        """Fuse n CALIBRATED records (an array, or a checked payload) now, in the caller's thread, and count them
+        (the one algorithm of a service)."""
         try:
             if self.state == "running":
-                self._process(batch)
+                self._process(batch if n <= MOST_ATTITUDE else attitude.as_array(batch), n)
             else:
-                self.svc.drop(f"{self.name}_disabled", f"{self.name} is disabled: {self.last_error}", len(batch))
+                self.svc.drop(f"{self.name}_disabled", f"{self.name} is disabled: {self.last_error}", n)
         finally:
-            self.svc.count("samples", len(batch))
+            self.svc.count("samples", n)
             self.svc.count("batches")
 
-    def _process(self, batch, batches: int = 1) -> None:
+    def _process(self, batch, n: int, batches: int = 1) -> None:
+        """Fuse n CALIBRATED samples (an array, or a payload of at most MOST_ATTITUDE) and publish their attitude."""
         first = not self.batches
-        for a in range(0, len(batch), MOST_ATTITUDE):  # one payload, unless a worker merged more than one holds
-            part = batch[a:a + MOST_ATTITUDE] if len(batch) > MOST_ATTITUDE else batch
-            payload, records = codec.new_payload(Kind.ATTITUDE, len(part))
+        for a in range(0, n, MOST_ATTITUDE):  # one payload, unless a worker merged more than one holds
+            part = batch[a:a + MOST_ATTITUDE] if n > MOST_ATTITUDE else batch
+            payload = codec.new_payload(Kind.ATTITUDE, codec.count(part))
             try:
-                self.runner.fuse(part, records)
+                self.runner.fuse(part, payload)  # filled in place
             except Exception as e:  # the algorithm's own fault: it must not take the service down
-                self._failed(batch[a:], e)
+                self._failed(n - a, e)
                 return
-            if self._gap:
-                records["flags"][0] |= GAP
-                self._gap = False
-            if first:
-                records["flags"][0] |= RESTART  # this stream begins here
-                first = False
-            self.publisher.put(payload)  # records is a view of it
-        self.svc.observe_latency(batch["t_host_ns"])
-        self.samples += len(batch)
+            if self._gap or first:
+                flags = codec.view(payload)[1]["flags"]
+                if self._gap:
+                    flags[0] |= GAP
+                    self._gap = False
+                if first:
+                    flags[0] |= RESTART  # this stream begins here
+                    first = False
+            self.publisher.put(payload)
+        self.svc.observe_latency(codec.t_host_ns(batch))
+        self.samples += n
         self.batches += batches
 
-    def _failed(self, batch, error: Exception) -> None:
-        """Count and log the failure; restart the algorithm from reset, or disable it after max_failures."""
+    def _failed(self, n: int, error: Exception) -> None:
+        """Count and log the failure of n samples; restart the algorithm from reset, or disable it after
+        max_failures."""
         self.failures += 1
-        self.failed_samples += len(batch)
+        self.failed_samples += n
         self.last_error = f"{type(error).__name__}: {error}"
-        self.svc.drop(f"{self.name}_failed", f"{self.name} raised on a batch of {len(batch)} samples "
-                      f"(failure {self.failures}): {self.last_error}", len(batch))
+        self.svc.drop(f"{self.name}_failed", f"{self.name} raised on a batch of {n} samples "
+                      f"(failure {self.failures}): {self.last_error}", n)
         if self.failures == 1:
             self.svc.log.error("%s failed", self.name, exc_info=error)
         if self.max_failures and self.failures >= self.max_failures:
@@ -236,19 +241,21 @@ class Pipeline:
 
 
 def warm(filt: Filter) -> None:
-    """Load the compiled code a live batch takes, for a batch as decoded and as merged by a worker, on a
-    throwaway filter of the same kind: compiling on the first live batch stalls the stream."""
+    """Load the compiled code live batches take, on throwaway filters of the same kind: payloads as a service's
+    one algorithm fuses them (the first starts the filter, the next goes on), and arrays as a worker merges
+    them. Compiling on the first live batch stalls the stream."""
     batch = messages.empty(Kind.CALIBRATED, 4)
     batch["t_sensor_ns"] = batch["t_host_ns"] = np.arange(1, 5) * 5_000_000
     batch["acc"] = (0.0, 0.0, 9.80665)
-    _, decoded = codec.decode(codec.encode(Kind.CALIBRATED, batch))
-    merged = np.concatenate([decoded, decoded])
+    merged = np.concatenate([batch, batch])
     merged["t_sensor_ns"] = np.arange(1, 9) * 5_000_000
-    for sample in (decoded, merged):
-        try:
-            attitude.Runner(type(filt)(filt.params)).fuse(sample)
-        except Exception:  # a filter that fails is counted and handled when it fails live, not here
-            return
+    try:
+        runner = attitude.Runner(type(filt)(filt.params))
+        for payload in (codec.encode(Kind.CALIBRATED, batch), codec.encode(Kind.CALIBRATED, merged[4:])):
+            runner.fuse(payload, codec.new_payload(Kind.ATTITUDE, 4))
+        attitude.Runner(type(filt)(filt.params)).fuse(merged)
+    except Exception:  # a filter that fails is counted and handled when it fails live, not here
+        return
 
 
 def serve(args, filters: list[Filter]) -> int:
@@ -272,20 +279,22 @@ def serve(args, filters: list[Filter]) -> int:
                     return
                 try:
                     payload = codec.payload_of(sample)
-                    _, batch = codec.decode(payload, expected=Kind.CALIBRATED)
+                    n = codec.check(payload, Kind.CALIBRATED)
                 except CodecError as e:
                     svc.drop("decode", str(e))
                     return
-                if len(batch) == 0:
+                if n == 0:
                     svc.count("empty_batches")
                     return
-                # One sample that goes on is told from its payload at once.
-                if len(batch) != 1 or not seqs.follows(*codec.first_seq_and_flags(payload)):
+                # One sample that goes on is told from its payload at once, and fused from it: no array is made.
+                batch = payload
+                if n != 1 or not seqs.follows(*codec.first_seq_and_flags(payload)):
+                    batch = codec.decode(payload)[1]  # writable: follow() flags GAP and RESTART in it
                     svc.count_seen(seqs.follow(batch))
                 if alone is not None:
-                    alone.fuse(batch)
+                    alone.fuse(batch, n)
                     return
-                handoff = Handoff(svc, batch, len(pipelines))
+                handoff = Handoff(svc, codec.decode(payload)[1] if batch is payload else batch, len(pipelines))
                 for p in pipelines:
                     p.offer(handoff)
 

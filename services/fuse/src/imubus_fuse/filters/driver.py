@@ -38,8 +38,11 @@ from typing import ClassVar
 
 import numba
 import numpy as np
-from imubus_contract.messages import (ACC_IGNORED, ACC_SATURATED, GAP, GYRO_SATURATED, GYRO_SKIPPED, GYRO_Z_ABSENT,
-                                      HAS_BIAS, INPUT_REJECTED, RESTART, ZERO_RATE_UNCALIBRATED)
+from imubus_contract import codec
+from imubus_contract.codec import HEADER_SIZE
+from imubus_contract.messages import (ACC_IGNORED, ACC_SATURATED, ATTITUDE, CALIBRATED, GAP, GYRO_SATURATED,
+                                      GYRO_SKIPPED, GYRO_Z_ABSENT, HAS_BIAS, INPUT_REJECTED, RESTART,
+                                      ZERO_RATE_UNCALIBRATED)
 
 from .base import IDENTITY, REASONS, SAMPLE, UP, Batch, Filter, ParamError
 from .geometry import kernel, norm3
@@ -62,6 +65,18 @@ _ACC_NONFINITE, _ACC_ZERO = REASONS.index("acc_nonfinite"), REASONS.index("acc_z
 _ACC_ABSURD = REASONS.index("acc_absurd")
 _TIME, _TIME_JUMP = REASONS.index("time_not_increasing"), REASONS.index("time_jump")
 _NUMERIC = REASONS.index("numeric")
+
+
+def as_records(batch, dtype):
+    """In compiled code: records as given, or those of a checked payload (bytes, bytearray) of that dtype."""
+
+
+@numba.extending.overload(as_records, jit_options={"error_model": "numpy"})
+def _as_records(batch, dtype):
+    if isinstance(batch, numba.types.Array):
+        return lambda batch, dtype: batch
+    # Viewed here: a record array made in Python for each message costs more than a filter step.
+    return lambda batch, dtype: np.frombuffer(batch, np.uint8)[HEADER_SIZE:].view(dtype)
 
 
 # -- the guard ---------------------------------------------------------------------------------------
@@ -234,11 +249,12 @@ def give(o, c, up, q, bias, flags):
 
 @numba.njit(inline="always", error_model="numpy")
 def records(init, step, output, s, flat, fresh, p, src, inp, res, out, counts, has_bias, t_last, before):
-    """loop() from CALIBRATED records src to ATTITUDE records out; (index of the last accepted sample or -1, its
-    time). inp and res are scratch SAMPLE and OUTPUT records as long as src; t_last is the time (ns) before
+    """loop() from CALIBRATED records src to ATTITUDE records out (either as a payload: as_records()); (index of
+    the last accepted sample or -1, its time). inp and res are scratch SAMPLE and OUTPUT records as long as src; t_last is the time (ns) before
     the first sample. The caller splits a batch where the filter restarts; given the calibration id of the
     samples before (before >= 0), a batch where it would (a RESTART flag, another id) is left untouched and
     (NOT_FUSED, t_last) returned."""
+    src, out = as_records(src, CALIBRATED), as_records(out, ATTITUDE)
     if before >= 0:
         for i in range(len(src)):
             if src[i].flags & RESTART or src[i].calibration_id != before:
@@ -386,11 +402,12 @@ class KernelFilter(Filter):
         return Batch(up=out["up"], q=out["q"], bias=out["bias"] if self.has_bias else None,
                      flags=out["flags"].astype(np.uint32))
 
-    def fuse_records(self, src: np.ndarray, out: np.ndarray, t_last: int, before: int = -1) -> tuple[int, int]:
-        """Fuse CALIBRATED records src into ATTITUDE records out (as long), t_last the time before src[0] (ns);
-        (index of the last accepted sample or -1, its time or t_last). Given the calibration id before src
-        (before >= 0), records that hold a start are left to the caller: (NOT_FUSED, t_last)."""
-        n = len(src)
+    def fuse_records(self, src, out, t_last: int, before: int = -1) -> tuple[int, int]:
+        """Fuse CALIBRATED records src into ATTITUDE records out (as long; either as records or as a checked
+        payload), t_last the time before src[0] (ns); (index of the last accepted sample or -1, its time or
+        t_last). Given the calibration id before src (before >= 0), records that hold a start are left to the
+        caller: (NOT_FUSED, t_last)."""
+        n = codec.count(src)
         # One sample, as live at 1 kHz: the filter's own scratch records, no allocation.
         inp, res = (self._in, self._out) if n == 1 else (np.empty(n, dtype=SAMPLE), np.empty(n, dtype=OUTPUT))
         last, t = type(self)._records(self._s, self._flat, self._fresh, self._p, src, inp, res, out, self._counts,
