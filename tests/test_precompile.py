@@ -30,9 +30,10 @@ START = textwrap.dedent("""
             if not filters.get(name).offline_only:
                 f = filters.create(name)
                 warm(f)
-                runner, payload = attitude.Runner(f), codec.encode(messages.Kind.CALIBRATED, out)
-                for _ in range(2):  # the first message starts the filter, the next is the usual one
-                    runner.fuse(payload, codec.new_payload(messages.Kind.ATTITUDE, len(out)))
+                runner = attitude.Runner(f)
+                for i in range(2):  # the first message starts the filter, the next is the usual one
+                    runner.fuse(codec.encode(messages.Kind.CALIBRATED, out[i:i + 1]),
+                                codec.new_payload(messages.Kind.ATTITUDE, 1))
                 attitude.Runner(f).run(out["t_sensor_ns"], out["gyro"], out["acc"], out["flags"],
                                        out["calibration_id"])
     print(sorted({e.data["dispatcher"].py_func.__qualname__ for _, e in compiled.buffer}))

@@ -7,8 +7,8 @@ import numpy as np
 from imubus_contract import codec, messages
 from imubus_contract.messages import GYRO_Z_ABSENT, HAS_BIAS, INPUT_REJECTED, RESTART
 
-from .filters.base import SAMPLE, Filter
-from .filters.driver import NOT_FUSED, give, take
+from .filters.base import NOT_FUSED, SAMPLE, Filter
+from .filters.driver import give, take
 from .filters.geometry import kernel
 
 
@@ -72,12 +72,12 @@ class Runner:
             out = messages.empty(messages.Kind.ATTITUDE, n)
         if not n:
             return out
-        if self._t_last is not None and getattr(self.filter, "fuse_records", None) is not None:
-            # The usual message, without a start: the filter's one call checks that, then fuses it. (Two payloads
+        if self._t_last is not None:
+            # The usual message, without a start: the filter's fast path checks that, then fuses it. (Two payloads
             # or two arrays: a compiled filter is loaded for those two forms only.)
             src, into = (batch, out) if isinstance(batch, np.ndarray) == isinstance(out, np.ndarray) else \
                 (as_array(batch), as_array(out))
-            last, t = self.filter.fuse_records(src, into, self._t_last, self._calibration)
+            last, t = self.filter.fuse_message(src, into, self._t_last, self._calibration)
             if last != NOT_FUSED:
                 self._t_last = t  # t_last itself if no sample was accepted
                 return out

@@ -251,8 +251,8 @@ def warm(filt: Filter) -> None:
     merged["t_sensor_ns"] = np.arange(1, 9) * 5_000_000
     try:
         runner = attitude.Runner(type(filt)(filt.params))
-        for payload in (codec.encode(Kind.CALIBRATED, batch), codec.encode(Kind.CALIBRATED, merged[4:])):
-            runner.fuse(payload, codec.new_payload(Kind.ATTITUDE, 4))
+        for i in range(len(batch)):  # at a sample per message, as at 1 kHz
+            runner.fuse(codec.encode(Kind.CALIBRATED, batch[i:i + 1]), codec.new_payload(Kind.ATTITUDE, 1))
         attitude.Runner(type(filt)(filt.params)).fuse(merged)
     except Exception:  # a filter that fails is counted and handled when it fails live, not here
         return

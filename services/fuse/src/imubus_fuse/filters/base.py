@@ -16,6 +16,8 @@ UP = (0.0, 0.0, 1.0)  # the output before the first usable accelerometer sample
 IDENTITY = (1.0, 0.0, 0.0, 0.0)
 
 # One sample in, as every filter takes it (run_samples); all float64, so that update() fills it as one flat array.
+NOT_FUSED = -2  # Filter.fuse_message(): left to the general path (a start in the message, or no fast path)
+
 SAMPLE = np.dtype([("gyro", "<f8", 3), ("acc", "<f8", 3), ("dt", "<f8"), ("acc_ok", "<f8"), ("gyro_ok", "<f8")])
 
 
@@ -222,6 +224,14 @@ class Filter:
         out = self.run_batch(np.array([gyro], dtype=float), np.array([acc], dtype=float), np.array([dt], dtype=float),
                              np.array([acc_trusted]), np.array([gyro_trusted]))
         return int(out.flags[0])
+
+    def fuse_message(self, src, out, t_last: int, before: int) -> tuple[int, int]:
+        """The live path (attitude.Runner.fuse): a message's CALIBRATED records src into as many ATTITUDE records
+        out (two arrays, or two payloads), t_last the time (ns) before src[0] and before the calibration id of
+        the samples before; (index of the last accepted sample or -1, its time or t_last). A filter without a
+        fast path, or a message with a start (RESTART, another calibration id), is left to the general path:
+        (NOT_FUSED, t_last)."""
+        return NOT_FUSED, t_last
 
 
 def unit_quat_and_up(q) -> tuple[tuple, tuple]:

@@ -44,7 +44,7 @@ from imubus_contract.messages import (ACC_IGNORED, ACC_SATURATED, ATTITUDE, CALI
                                       GYRO_SKIPPED, GYRO_Z_ABSENT, HAS_BIAS, INPUT_REJECTED, RESTART,
                                       ZERO_RATE_UNCALIBRATED)
 
-from .base import IDENTITY, REASONS, SAMPLE, UP, Batch, Filter, ParamError
+from .base import IDENTITY, NOT_FUSED, REASONS, SAMPLE, UP, Batch, Filter, ParamError
 from .geometry import kernel, norm3
 
 MAX_ACC = 1000.0  # m/s²; a larger reading is a broken sample, not a motion (about 100 g)
@@ -55,8 +55,6 @@ OUTPUT = np.dtype([("up", "<f8", 3), ("q", "<f8", 4), ("bias", "<f8", 3), ("flag
 
 # Input flags that still describe the attitude computed from the sample, so they are passed on.
 PASSED_ON = np.uint32(GAP | RESTART | ZERO_RATE_UNCALIBRATED | ACC_SATURATED | GYRO_SATURATED | GYRO_Z_ABSENT)
-
-NOT_FUSED = -2  # records(): the batch holds a start, for the caller to split
 
 # What the guard decides for a sample.
 REJECT, WAIT, INIT, STEP = 0, 1, 2, 3  # WAIT: not initialised and no trusted accelerometer yet
@@ -247,6 +245,13 @@ def give(o, c, up, q, bias, flags):
     o.roll, o.pitch = math.atan2(ry, rz), math.atan2(-rx, math.hypot(ry, rz))
 
 
+@kernel
+def give_payload(out, src, row, flags):
+    """give() for a payload of one sample: ATTITUDE out from a filter's outputs row (q, up, bias) and flags, and
+    the CALIBRATED payload src (a library filter's live path: one call for the record)."""
+    give(as_records(out, ATTITUDE)[0], as_records(src, CALIBRATED)[0], row[4:7], row[0:4], row[7:10], flags)
+
+
 @numba.njit(inline="always", error_model="numpy")
 def records(init, step, output, s, flat, fresh, p, src, inp, res, out, counts, has_bias, t_last, before):
     """loop() from CALIBRATED records src to ATTITUDE records out (either as a payload: as_records()); (index of
@@ -325,8 +330,8 @@ class KernelFilter(Filter):
         if names[0] != "initialised" or any(cls.STATE[n].base != np.float64 for n in names):
             raise TypeError(f"{cls.__name__}.STATE must come from driver.state_dtype (initialised first, "
                             "all float64)")
-        if cls._records is None:
-            cls.fuse_records = None  # no records wrapper: the Runner fuses through run_samples() instead
+        if cls._records is None:  # no records wrapper: the Runner fuses through run_samples() instead
+            cls.fuse_records, cls.fuse_message = None, Filter.fuse_message
 
     def reset(self) -> None:
         super().reset()
@@ -415,6 +420,8 @@ class KernelFilter(Filter):
         if n and last != NOT_FUSED:
             self._keep(None if n == 1 else res[-1])
         return last, t
+
+    fuse_message = fuse_records  # Filter.fuse_message(): records() leaves a message with a start untouched
 
     def _keep(self, o=None) -> None:
         """The outputs of the last sample (an OUTPUT record; default: update()'s, in _out) become the filter's up,

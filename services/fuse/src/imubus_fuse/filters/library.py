@@ -1,13 +1,19 @@
 """Filters whose state lives in a library (vqf, imufusion), stepped from Python after the driver's guard."""
 
+import struct
+
 import numpy as np
-from imubus_contract.messages import INPUT_REJECTED
+from imubus_contract import codec
+from imubus_contract.codec import HEADER_SIZE
+from imubus_contract.messages import ACC_SATURATED, GYRO_SATURATED, INPUT_REJECTED, RESTART
 
 from . import driver
-from .base import IDENTITY, REASONS, SAMPLE, UP, Batch, Filter, is_unit
+from .base import IDENTITY, NOT_FUSED, REASONS, SAMPLE, UP, Batch, Filter, is_unit
 
 _NUMERIC = REASONS.index("numeric")
 _NO_BIAS = (0.0, 0.0, 0.0)
+# A CALIBRATED record as Python values: seq, t_sensor_ns, t_host_ns, flags, acc (3), gyro (3), calibration_id.
+_CALIBRATED = struct.Struct("<QqqI3d3dI")
 
 
 class LibraryFilter(Filter):
@@ -25,6 +31,7 @@ class LibraryFilter(Filter):
         self._q, self._up = IDENTITY, UP
         self._bias = _NO_BIAS if self.has_bias else None
         self._in = np.zeros(1, dtype=SAMPLE)  # update()'s one sample
+        self._row = np.zeros(10)  # the outputs (q, up, bias) a live sample's record is made from
         self._in_flat = self._in.view(np.float64)
         # Load the compiled guard now, not when the first sample arrives: an all-untrusted sample
         # that nothing initialised waits, and no batch at all, change and count nothing.
@@ -56,6 +63,20 @@ class LibraryFilter(Filter):
         if action != driver.REJECT:
             self._initialised = action >= driver.INIT
         return self._one(action, gyro if gyro_trusted else None, acc if acc_trusted else None, dt_eff, flags)
+
+    def fuse_message(self, src, out, t_last: int, before: int) -> tuple[int, int]:
+        # A payload of one sample, as live at a sample per message: update() on its values, read without
+        # numpy, and its record made in one compiled call. Anything else takes the general path.
+        if isinstance(src, np.ndarray) or codec.count(src) != 1:
+            return NOT_FUSED, t_last
+        _, t, _, flags, ax, ay, az, gx, gy, gz, calibration = _CALIBRATED.unpack_from(src, HEADER_SIZE)
+        if flags & RESTART or calibration != before:
+            return NOT_FUSED, t_last
+        out_flags = self.update((gx, gy, gz), (ax, ay, az), (t - t_last) * 1e-9, not flags & ACC_SATURATED,
+                                not flags & GYRO_SATURATED)
+        self._row[:] = self._q + self._up + (self._bias or _NO_BIAS)
+        driver.give_payload(out, src, self._row, out_flags)
+        return (-1, t_last) if out_flags & INPUT_REJECTED else (0, t)
 
     def run_samples(self, inp) -> Batch:
         n = len(inp)
