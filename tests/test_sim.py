@@ -9,7 +9,7 @@ from imubus_acquire.board import Board, BoardParams, readings, rotate_to_sensor
 from imubus_acquire.motion import G0, PERIOD_S, Motion
 from imubus_acquire.pacing import Schedule
 from imubus_acquire.sim import Simulator
-from imubus_contract import frames, messages
+from imubus_contract import codec, frames, messages
 
 VREF, FULL = 3.3, 1023
 
@@ -198,6 +198,17 @@ def test_samples_computed_ahead_in_a_thread_are_the_same():
     assert not thread.is_alive()
     expected, _ = Simulator(rate_hz=100.0, seed=9).next_batch(2205, 0)
     assert np.array_equal(np.concatenate(got), expected)
+
+
+def test_payloads_are_the_batches_encoded_with_their_host_time():
+    # What the service publishes: cut from the samples' bytes, within and across blocks, as encode() makes them.
+    arrays, payloads = Simulator(rate_hz=100.0, seed=4), Simulator(rate_hz=100.0, seed=4)
+    for i, n in enumerate([1] * 60 + [7, 1, 100, 1, 3]):  # blocks of 50 samples: within, across and beyond them
+        raw, truth = arrays.next_batch(n, 1_000 + i)
+        got = payloads.next_payloads(n, 1_000 + i)
+        assert got == (codec.encode(messages.Kind.RAW, raw), codec.encode(messages.Kind.TRUTH, truth)), i
+    with pytest.raises(ValueError, match="whole RAW records"):
+        codec.stamped(messages.Kind.RAW, b"\0" * 45, 0)
 
 
 def test_simulator_noise_matches_the_parameters():

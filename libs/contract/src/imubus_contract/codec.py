@@ -12,6 +12,8 @@ _HEAD = struct.Struct("<4sBBHI")  # magic, version, kind, record size, record co
 HEADER_SIZE = _HEAD.size
 # The fields every kind's records begin with: seq, t_sensor_ns, t_host_ns, flags (messages._HEADER).
 _T_HOST = struct.Struct("<16xq")
+_T_HOST_OFFSET = 16
+_I64 = struct.Struct("<q")
 _SEQ_FLAGS = struct.Struct("<Q16xI")
 _COUNT = struct.Struct("<8xI")
 # A payload no receiver accepts: larger ones are refused unread (a batch of a few seconds at kHz
@@ -48,6 +50,22 @@ def encode(kind: Kind, records: np.ndarray) -> bytes:
         raise ValueError(f"{len(records)} {kind.name} records do not fit one payload (at most "
                          f"{most}): split the batch with encode_split")
     return _HEAD.pack(MAGIC, VERSION, kind, dtype.itemsize, len(records)) + records.tobytes()
+
+
+def stamped(kind: Kind, records: bytes | memoryview, t_host_ns: int) -> bytearray:
+    """A payload of a kind's records given as their bytes, every record's t_host_ns set to t_host_ns (ns): a
+    source of samples computed ahead makes each message from bytes, without slicing and encoding arrays."""
+    kind, dtype, most = _LAYOUT[kind] if kind in _LAYOUT else _LAYOUT[Kind(kind)]
+    n, rest = divmod(len(records), dtype.itemsize)
+    if rest or n > most:
+        raise ValueError(f"{len(records)} bytes are not whole {kind.name} records that fit one payload")
+    payload = bytearray(_HEAD.pack(MAGIC, VERSION, kind, dtype.itemsize, n))
+    payload += records
+    if n == 1:
+        _I64.pack_into(payload, HEADER_SIZE + _T_HOST_OFFSET, t_host_ns)
+    else:
+        np.frombuffer(payload, dtype=dtype, offset=HEADER_SIZE)["t_host_ns"] = t_host_ns
+    return payload
 
 
 def new_payload(kind: Kind, n: int) -> bytearray:

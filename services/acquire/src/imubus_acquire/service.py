@@ -259,13 +259,13 @@ def publish_sim(svc: Service, sim: Simulator, batch: int, speed: float = 1.0) ->
                     last_warning = now
                     svc.log.warning("%.1f ms behind schedule (%d times so far); catching up",
                                     schedule.late_s * 1e3, schedule.behind_episodes)
-            raw, truth = sim.next_batch(batch, time.time_ns())
-            if first:
-                raw["flags"][0] |= RESTART  # the stream begins: downstream can tell a restart from a loss
-                truth["flags"][0] |= RESTART
+            raw, truth = sim.next_payloads(batch, time.time_ns())
+            if first:  # the stream begins: downstream can tell a restart from a loss
+                for payload in (raw, truth):
+                    codec.view(payload)[1]["flags"][0] |= RESTART
                 first = False
-            raw_pub.put(codec.encode(Kind.RAW, raw))
-            truth_pub.put(codec.encode(Kind.TRUTH, truth))
+            raw_pub.put(raw)
+            truth_pub.put(truth)
             svc.count("samples_published", batch)
             sim.idle()
     finally:

@@ -5,7 +5,7 @@ import threading
 
 import numpy as np
 
-from imubus_contract import frames, messages
+from imubus_contract import codec, frames, messages
 
 from .board import Board, BoardParams, readings
 from .motion import Motion
@@ -22,6 +22,7 @@ BLOCK_MAX = 2000
 # 8 in every 4000 instead of 2 to 3 in every 500).
 AHEAD_S = 4.0
 AHEAD_MAX = 32_000
+_RAW_SIZE, _TRUTH_SIZE = messages.RAW.itemsize, messages.TRUTH.itemsize
 
 
 class Simulator:
@@ -38,6 +39,7 @@ class Simulator:
         self.seq = 0  # the sequence number of the first sample not computed yet
         self._block = max(1, min(round(self.rate_hz * BLOCK_S), BLOCK_MAX))
         self._ahead = self._compute(0)
+        self._ahead_bytes: tuple | None = None  # the records of _ahead as bytes, once next_payloads() wants them
         self._next = 0  # index in _ahead of the first sample not returned yet
         self._blocks: queue.Queue | None = None  # blocks computed by compute_ahead(), in order
         self._taken = False  # next_batch() took a block computed ahead since the last idle()
@@ -47,6 +49,23 @@ class Simulator:
 
         They are slices of the samples computed ahead, each returned once: writable, and the caller's.
         """
+        a, b = self._take(n)
+        raw, truth = self._ahead[0][a:b], self._ahead[1][a:b]
+        raw["t_host_ns"] = truth["t_host_ns"] = t_host_ns
+        return raw, truth
+
+    def next_payloads(self, n: int, t_host_ns: int) -> tuple[bytearray, bytearray]:
+        """next_batch() as a RAW and a TRUTH payload, their host time t_host_ns: cut from the samples computed
+        ahead as bytes, as slicing, stamping and encoding record arrays costs more than a sample at 1 kHz."""
+        a, b = self._take(n)
+        if self._ahead_bytes is None:
+            self._ahead_bytes = tuple(memoryview(part.tobytes()) for part in self._ahead)
+        raw, truth = self._ahead_bytes
+        return (codec.stamped(messages.Kind.RAW, raw[a * _RAW_SIZE:b * _RAW_SIZE], t_host_ns),
+                codec.stamped(messages.Kind.TRUTH, truth[a * _TRUTH_SIZE:b * _TRUTH_SIZE], t_host_ns))
+
+    def _take(self, n: int) -> tuple[int, int]:
+        """Where in _ahead the next n samples are, computing (or waiting for) more first if needed."""
         if self._next + n > len(self._ahead[0]):
             parts = [tuple(part[self._next:] for part in self._ahead)]
             while sum(len(p[0]) for p in parts) < n or len(parts) == 1:
@@ -54,12 +73,10 @@ class Simulator:
             if not len(parts[0][0]):
                 parts.pop(0)  # the usual case, a batch that divides the block: no copy
             self._ahead = parts[0] if len(parts) == 1 else tuple(np.concatenate(f) for f in zip(*parts))
+            self._ahead_bytes = None
             self._next = 0
-        a, b = self._next, self._next + n
-        self._next = b
-        raw, truth = self._ahead[0][a:b], self._ahead[1][a:b]
-        raw["t_host_ns"] = truth["t_host_ns"] = t_host_ns
-        return raw, truth
+        self._next += n
+        return self._next - n, self._next
 
     def compute_ahead(self, stop: threading.Event) -> threading.Thread:
         """Compute the blocks next_batch() takes in a thread of its own, one block ahead, until stop is set:

@@ -106,9 +106,10 @@ class LiveCalibration:
                 out = codec.view(payload)[1]
                 kept = out[finite_rows(out)]
                 payload, n = codec.new_payload(messages.Kind.CALIBRATED, len(kept)), len(kept)
-                codec.view(payload)[1][:] = kept
+                out = codec.view(payload)[1]
+                out[:] = kept
                 if tracking:
-                    self.tracker.correct(codec.view(payload)[1])
+                    self.tracker.correct(out)
             if tracking:
                 self._log_bias_state()
             elif self.tracker is not None:

@@ -179,7 +179,7 @@ class Pipeline:
         first = not self.batches
         for a in range(0, n, MOST_ATTITUDE):  # one payload, unless a worker merged more than one holds
             part = batch[a:a + MOST_ATTITUDE] if n > MOST_ATTITUDE else batch
-            payload = codec.new_payload(Kind.ATTITUDE, codec.count(part))
+            payload = codec.new_payload(Kind.ATTITUDE, n if part is batch else len(part))
             try:
                 self.runner.fuse(part, payload)  # filled in place
             except Exception as e:  # the algorithm's own fault: it must not take the service down

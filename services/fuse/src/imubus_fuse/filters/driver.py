@@ -254,11 +254,11 @@ def give_payload(out, src, row, flags):
 
 @numba.njit(inline="always", error_model="numpy")
 def records(init, step, output, s, flat, fresh, p, src, inp, res, out, counts, has_bias, t_last, before):
-    """loop() from CALIBRATED records src to ATTITUDE records out (either as a payload: as_records()); (index of
-    the last accepted sample or -1, its time). inp and res are scratch SAMPLE and OUTPUT records as long as src; t_last is the time (ns) before
-    the first sample. The caller splits a batch where the filter restarts; given the calibration id of the
-    samples before (before >= 0), a batch where it would (a RESTART flag, another id) is left untouched and
-    (NOT_FUSED, t_last) returned."""
+    """loop() from CALIBRATED records src to ATTITUDE records out (arrays, or payloads: as_records()); (index of
+    the last accepted sample or -1, its time). inp and res are scratch SAMPLE and OUTPUT records as long as src;
+    t_last is the time (ns) before the first sample. The caller splits a batch where the filter restarts; given
+    the calibration id of the samples before (before >= 0), a batch where it would (a RESTART flag, another id)
+    is left untouched and (NOT_FUSED, t_last) returned."""
     src, out = as_records(src, CALIBRATED), as_records(out, ATTITUDE)
     if before >= 0:
         for i in range(len(src)):
