@@ -33,13 +33,15 @@ def pieces(n: int):
     raw_payloads = [codec.encode(Kind.RAW, raw[i:i + 1]) for i in range(n)]
     calibrated = [conversion.calibrate(raw[i:i + 1])[0] for i in range(n)]
     cal_payloads = [codec.encode(Kind.CALIBRATED, c) for c in calibrated]
-    runner = attitude.Runner(filters.create("inertial"))
+    runners = {name: attitude.Runner(filters.create(name)) for name in ("inertial", "vqf")}
 
     def convert_and_track(i):  # as the live service calls it: payload to payload, no array made
-        conversion.fill_and_track(raw_payloads[i], codec.new_payload(Kind.CALIBRATED, 1), 0, tracker)
+        _, rest = conversion.fill_and_track(raw_payloads[i], codec.new_payload(Kind.CALIBRATED, 1), 0, tracker)
+        if rest is not None:  # (the service calls it once the payload is sent)
+            rest()
 
-    def fuse(i):
-        runner.fuse(calibrated[i], codec.view(codec.new_payload(Kind.ATTITUDE, 1))[1])
+    def fuse(name):  # as the live service calls it: payload to payload
+        return lambda i: runners[name].fuse(cal_payloads[i], codec.new_payload(Kind.ATTITUDE, 1))
 
     return [
         ("call", lambda i: None),
@@ -47,7 +49,8 @@ def pieces(n: int):
         ("view RAW", lambda i: codec.view(raw_payloads[i], expected=Kind.RAW)),
         ("convert + bias tracker", convert_and_track),
         ("decode CALIBRATED", lambda i: codec.decode(cal_payloads[i], expected=Kind.CALIBRATED)),
-        ("fuse (inertial), Runner.fuse", fuse),
+        ("fuse (inertial), Runner.fuse", fuse("inertial")),
+        ("fuse (vqf), Runner.fuse", fuse("vqf")),
     ]
 
 

@@ -109,17 +109,26 @@ def test_records_corrected_in_place_match_update(batch):
     assert a.bias_dps == b.bias_dps and a.updates == b.updates > 0
 
 
-def test_the_live_service_tracks_message_by_message_as_the_offline_tracker():
+@pytest.mark.parametrize("finish", [True, False])
+def test_the_live_service_tracks_message_by_message_as_the_offline_tracker(finish):
     # LiveCalibration converts and tracks a payload's records in one compiled call, resumed from Python at
-    # each window assessment: the same samples as the conversion then the tracker over the whole stream.
+    # each window assessment (after the payload is sent: finish(); or, without it, before the next message):
+    # the same samples as the conversion then the tracker over the whole stream.
     # 3 s at rest, then moving; the gyro's zero 0.75 and -0.5 deg/s off the datasheet's, a bias to track.
     raw, _ = Simulator(1000.0, seed=3, params=BoardParams(gyro_zero_rate_v=(1.2315, 1.229))).next_batch(6000, 0)
     params = BiasParams(rest_s=1.0, confirm_s=0.5)
     svc = SimpleNamespace(log=logging.getLogger("test_bias"), device="live0", detail=None,
                           count=lambda *a: None, drop=lambda *a: None, count_seen=lambda *a: None)
     live = LiveCalibration(svc, load_profile("acc_gyro"), StillLimits(), measure=False, bias=params)
-    got = np.concatenate([codec.view(live.process(codec.encode(messages.Kind.RAW, raw[i:i + 1]), 1)[0])[1]
-                          for i in range(len(raw))])
+    got, left = [], 0
+    for i in range(len(raw)):  # as the service does: the payload, then what is left of the tracker's work
+        got.append(codec.view(live.process(codec.encode(messages.Kind.RAW, raw[i:i + 1]), 1)[0])[1])
+        left += live._rest is not None
+        if finish:
+            live.finish()
+    live.finish()
+    got = np.concatenate(got)
+    assert left >= 50  # a window assessed every 0.1 s, once its sample was out
     conversion = Conversion(load_profile("acc_gyro"))
     expected = conversion.calibrate_batch(raw, extra_flags=messages.ZERO_RATE_UNCALIBRATED)
     offline = BiasTracker(axes=(True, True, conversion.has_z), params=params)

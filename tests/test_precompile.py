@@ -26,6 +26,7 @@ START = textwrap.dedent("""
         raw = messages.empty(messages.Kind.RAW, 10)
         raw["t_sensor_ns"] = np.arange(1, 11) * 1_000_000
         out = codec.view(cal.process(codec.encode(messages.Kind.RAW, raw), len(raw))[0])[1]
+        cal.finish()
         for name in filters.names():
             if not filters.get(name).offline_only:
                 f = filters.create(name)

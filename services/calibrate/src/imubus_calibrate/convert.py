@@ -9,7 +9,7 @@ from imubus_contract import codec, messages
 from imubus_contract.units import DEG, STANDARD_GRAVITY
 
 from .calibration import Calibration
-from .bias_kernel import DONE
+from .bias_kernel import ASSESS, DONE
 from .kernel import MAX_CHANNELS, PARAMS, calibrate_payload, calibrate_rows
 from .profiles import AXES, Profile
 
@@ -164,15 +164,25 @@ class Conversion:
         place: the live path; how many samples are not finite."""
         return calibrate_rows(self._params, self._z_absent | extra_flags, self._no_bias, raw, out)
 
-    def fill_and_track(self, raw_payload: bytes, payload: bytearray, extra_flags: int, tracker) -> int:
+    def fill_and_track(self, raw_payload: bytes, payload: bytearray, extra_flags: int, tracker):
         """fill() of a checked RAW payload's records into a CALIBRATED payload of as many (codec.new_payload), then
-        tracker.correct() over them (a BiasTracker), in one compiled call for the most part: how many samples are
-        not finite (with any, nothing is tracked: the caller drops them, then corrects what is left)."""
+        tracker.correct() over them (a BiasTracker), in one compiled call for the most part: (how many samples
+        are not finite, None or what is left to do). With non-finite samples nothing is tracked: the caller drops
+        them, then corrects what is left. What is left, a function to call before the tracker takes more, is the
+        tracker's Python part (a rest window to assess) once every record is written: the payload can be sent
+        first."""
         non_finite, i, why = calibrate_payload(self._params, self._z_absent | extra_flags, raw_payload, payload,
                                                *tracker.kernel_args)
-        if not non_finite and why != DONE:  # a window to assess or a buffer to grow: Python's part
+        if non_finite or why == DONE:
+            return non_finite, None
+
+        def rest():
             tracker.resume(codec.view(payload)[1], i, why)
-        return non_finite
+
+        if why == ASSESS and i == codec.count(payload) - 1:  # the last sample's gyro is corrected already
+            return 0, rest
+        rest()  # a window to assess, or a buffer to grow, before the records that follow are written
+        return 0, None
 
 
 def _params(c: Conversion) -> np.ndarray:

@@ -63,6 +63,7 @@ class LiveCalibration:
         self.tracker = (BiasTracker(axes=(True, True, self.conversion.has_z), params=bias, limits=still)
                         if bias is not None else None)
         self._bias_state = None
+        self._rest = None  # the bias tracker's work on the last payload, left until it is sent (finish())
         self.seqs = SeqWatch()  # the input's seq
         self._lock = threading.Lock()
         log = svc.log
@@ -86,8 +87,10 @@ class LiveCalibration:
     def process(self, raw_payload: bytes, n: int) -> tuple[bytearray, int]:
         """A RAW payload of n records (codec.check) -> the CALIBRATED payload to publish and its record count
         (non-finite samples dropped); GAP and RESTART flag what the input's seq showed. At a sample per message
-        no array is made unless something is wrong: the compiled call reads and writes the payloads."""
+        no array is made unless something is wrong: the compiled call reads and writes the payloads. Call
+        finish() once the payload is sent."""
         with self._lock:
+            self._catch_up()
             measuring = self.zero_rate_state == "measuring"
             if measuring:
                 self._measure(codec.view(raw_payload)[1])
@@ -95,7 +98,7 @@ class LiveCalibration:
             payload = codec.new_payload(messages.Kind.CALIBRATED, n)
             tracking = self.tracker is not None and not measuring
             if tracking:  # the conversion and the bias tracker in one call, as a sample a message needs
-                non_finite = self.conversion.fill_and_track(raw_payload, payload, extra, self.tracker)
+                non_finite, self._rest = self.conversion.fill_and_track(raw_payload, payload, extra, self.tracker)
             else:
                 non_finite = self.conversion.fill(codec.view(raw_payload)[1], codec.view(payload)[1], extra)
             # The flags come with the records: flagged in payload. One sample that goes on is told from its header.
@@ -116,10 +119,24 @@ class LiveCalibration:
                 codec.view(payload)[1]["gyro"] -= self.tracker.bias  # held while the zero rate is measured
         return payload, n
 
+    def finish(self) -> None:
+        """What process() left of the bias tracker's work until its payload was sent (a rest window's assessment:
+        0.1 to 0.2 ms every tenth of a window, which would have held that sample back); process() does it first
+        if it was not."""
+        with self._lock:
+            self._catch_up()
+
+    def _catch_up(self) -> None:
+        if self._rest is not None:
+            rest, self._rest = self._rest, None
+            rest()
+            self._log_bias_state()
+
     # -- zero rate ----------------------------------------------------------------------------------
     def request_zero_rate(self, start: bool = True) -> dict:
         """The reply of the zero_rate queryable; starts a measurement if asked and none is running."""
         with self._lock:
+            self._catch_up()
             if start and self.zero_rate_state != "measuring":
                 self._start_measurement("requested over " + keys.calibration_zero_rate(self.svc.device))
             return self._zero_rate_reply()
@@ -241,6 +258,7 @@ class LiveCalibration:
     def detail(self) -> dict:
         """The status detail: the calibration, zero rate and bias tracking in force."""
         with self._lock:
+            self._catch_up()
             return self._detail()
 
     def _detail(self) -> dict:
@@ -276,7 +294,7 @@ def warm(conversion: Conversion, still: StillLimits) -> None:
     raw_payload, payload = codec.encode(messages.Kind.RAW, messages.empty(messages.Kind.RAW, 0)), \
         codec.new_payload(messages.Kind.CALIBRATED, 0)
     conversion.fill(codec.view(raw_payload)[1], codec.view(payload)[1])
-    conversion.fill_and_track(raw_payload, payload, 0, tracker)
+    conversion.fill_and_track(raw_payload, payload, 0, tracker)  # nothing is left to do with no samples
     assess(np.arange(2.0), np.ones((2, 3)), np.zeros((2, 2)), still)
 
 
@@ -320,6 +338,7 @@ def run(args: argparse.Namespace, profile: Profile, still: StillLimits, calibrat
                     pub.put(payload)
                     svc.count("samples_out", n)
                     svc.observe_latency(codec.t_host_ns(payload))
+                    cal.finish()
             except Exception as e:  # keep serving; the failure is counted and logged
                 svc.drop("internal", f"{type(e).__name__}: {e}", n_in)
 
