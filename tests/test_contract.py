@@ -222,5 +222,9 @@ def test_a_payloads_first_fields_are_read_without_numpy():
     assert type(codec.t_host_ns(one)) is int and codec.t_host_ns(one) == 2**62
     np.testing.assert_array_equal(codec.t_host_ns(payload), [2**62, 1])
     np.testing.assert_array_equal(codec.t_host_ns(batch), [2**62, 1])
+    assert codec.records(payload).tobytes() == batch.tobytes() and not codec.records(payload).flags.writeable
+    made = codec.new_payload(Kind.ATTITUDE, 2)
+    codec.records(made)[:] = batch  # writable: a payload filled in place
+    assert bytes(made) == payload
     with pytest.raises(codec.CodecError, match="CALIBRATED"):
         codec.check(payload, Kind.CALIBRATED)

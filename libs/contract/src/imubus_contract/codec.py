@@ -135,6 +135,11 @@ def view(payload: bytes, expected: Kind | None = None) -> tuple[Kind, np.ndarray
     return kind, np.frombuffer(payload, dtype=dtype, offset=HEADER_SIZE)
 
 
+def records(payload: bytes | bytearray) -> np.ndarray:
+    """The records of a checked payload, or of one new_payload() made: view() without the check again."""
+    return np.frombuffer(payload, dtype=_LAYOUT[payload[5]][1], offset=HEADER_SIZE)
+
+
 def count(batch: np.ndarray | bytes | bytearray) -> int:
     """How many records: an array's length, or a checked payload's count (read from its header)."""
     return len(batch) if isinstance(batch, np.ndarray) else _COUNT.unpack_from(batch)[0]
@@ -145,7 +150,7 @@ def t_host_ns(batch: np.ndarray | bytes | bytearray) -> int | np.ndarray:
     read without numpy (what a stage needs of a message of one sample, for less than a record view costs)."""
     if isinstance(batch, np.ndarray):
         return batch["t_host_ns"]
-    return _T_HOST.unpack_from(batch, HEADER_SIZE)[0] if count(batch) == 1 else view(batch)[1]["t_host_ns"]
+    return _T_HOST.unpack_from(batch, HEADER_SIZE)[0] if count(batch) == 1 else records(batch)["t_host_ns"]
 
 
 def first_seq_and_flags(payload: bytes | bytearray) -> tuple[int, int]:

@@ -262,7 +262,7 @@ def publish_sim(svc: Service, sim: Simulator, batch: int, speed: float = 1.0) ->
             raw, truth = sim.next_payloads(batch, time.time_ns())
             if first:  # the stream begins: downstream can tell a restart from a loss
                 for payload in (raw, truth):
-                    codec.view(payload)[1]["flags"][0] |= RESTART
+                    codec.records(payload)["flags"][0] |= RESTART
                 first = False
             raw_pub.put(raw)
             truth_pub.put(truth)

@@ -177,7 +177,7 @@ class Conversion:
             return non_finite, None
 
         def rest():
-            tracker.resume(codec.view(payload)[1], i, why)
+            tracker.resume(codec.records(payload), i, why)
 
         if why == ASSESS and i == codec.count(payload) - 1:  # the last sample's gyro is corrected already
             return 0, rest

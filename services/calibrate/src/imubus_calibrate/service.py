@@ -93,30 +93,30 @@ class LiveCalibration:
             self._catch_up()
             measuring = self.zero_rate_state == "measuring"
             if measuring:
-                self._measure(codec.view(raw_payload)[1])
+                self._measure(codec.records(raw_payload))
             extra = 0 if self._zero_measured() else messages.ZERO_RATE_UNCALIBRATED
             payload = codec.new_payload(messages.Kind.CALIBRATED, n)
             tracking = self.tracker is not None and not measuring
             if tracking:  # the conversion and the bias tracker in one call, as a sample a message needs
                 non_finite, self._rest = self.conversion.fill_and_track(raw_payload, payload, extra, self.tracker)
             else:
-                non_finite = self.conversion.fill(codec.view(raw_payload)[1], codec.view(payload)[1], extra)
+                non_finite = self.conversion.fill(codec.records(raw_payload), codec.records(payload), extra)
             # The flags come with the records: flagged in payload. One sample that goes on is told from its header.
             if n != 1 or not self.seqs.follows(*codec.first_seq_and_flags(payload)):
-                self.svc.count_seen(self.seqs.follow(codec.view(payload)[1]))
+                self.svc.count_seen(self.seqs.follow(codec.records(payload)))
             if non_finite:
                 self.svc.drop("non_finite", f"{non_finite} sample(s) with non-finite values", non_finite)
-                out = codec.view(payload)[1]
+                out = codec.records(payload)
                 kept = out[finite_rows(out)]
                 payload, n = codec.new_payload(messages.Kind.CALIBRATED, len(kept)), len(kept)
-                out = codec.view(payload)[1]
+                out = codec.records(payload)
                 out[:] = kept
                 if tracking:
                     self.tracker.correct(out)
             if tracking:
                 self._log_bias_state()
             elif self.tracker is not None:
-                codec.view(payload)[1]["gyro"] -= self.tracker.bias  # held while the zero rate is measured
+                codec.records(payload)["gyro"] -= self.tracker.bias  # held while the zero rate is measured
         return payload, n
 
     def finish(self) -> None:
@@ -293,7 +293,7 @@ def warm(conversion: Conversion, still: StillLimits) -> None:
     tracker = BiasTracker(limits=still)  # a throwaway one: no samples go in
     raw_payload, payload = codec.encode(messages.Kind.RAW, messages.empty(messages.Kind.RAW, 0)), \
         codec.new_payload(messages.Kind.CALIBRATED, 0)
-    conversion.fill(codec.view(raw_payload)[1], codec.view(payload)[1])
+    conversion.fill(codec.records(raw_payload), codec.records(payload))
     conversion.fill_and_track(raw_payload, payload, 0, tracker)  # nothing is left to do with no samples
     assess(np.arange(2.0), np.ones((2, 3)), np.zeros((2, 2)), still)
 
@@ -333,7 +333,7 @@ def run(args: argparse.Namespace, profile: Profile, still: StillLimits, calibrat
                 payload, n = cal.process(raw, n_in)
                 if n:
                     if not started:
-                        codec.view(payload)[1]["flags"][0] |= messages.RESTART  # this stream begins here
+                        codec.records(payload)["flags"][0] |= messages.RESTART  # this stream begins here
                         started = True
                     pub.put(payload)
                     svc.count("samples_out", n)

@@ -149,7 +149,7 @@ def as_array(batch):
     that a compiled filter always gets writable arrays (numba compiles again for read-only ones)."""
     if isinstance(batch, np.ndarray):
         return batch
-    return (codec.view if isinstance(batch, bytearray) else codec.decode)(batch)[1]
+    return codec.records(batch) if isinstance(batch, bytearray) else codec.decode(batch)[1]
 
 
 @kernel

@@ -186,7 +186,7 @@ class Pipeline:
                 self._failed(n - a, e)
                 return
             if self._gap or first:
-                flags = codec.view(payload)[1]["flags"]
+                flags = codec.records(payload)["flags"]
                 if self._gap:
                     flags[0] |= GAP
                     self._gap = False
