@@ -69,8 +69,8 @@ def stamped(kind: Kind, records: bytes | memoryview, t_host_ns: int) -> bytearra
 
 
 def new_payload(kind: Kind, n: int) -> bytearray:
-    """A payload of n zeroed records of a kind, filled in place (view() of it is writable) and sent as it is: a
-    stage at a sample per message pays for every copy and every call."""
+    """A payload of n zeroed records of a kind, filled in place (its records() are writable) and sent as it is:
+    a stage at a sample per message pays for every copy and every call."""
     kind, dtype, most = _LAYOUT[kind] if kind in _LAYOUT else _LAYOUT[Kind(kind)]
     if n > most:
         raise ValueError(f"{n} {kind.name} records do not fit one payload (at most {most})")

@@ -6,7 +6,6 @@ call)."""
 
 import numba
 import numpy as np
-
 from imubus_contract.codec import HEADER_SIZE
 from imubus_contract.messages import CALIBRATED, RAW
 
