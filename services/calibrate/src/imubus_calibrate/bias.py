@@ -171,7 +171,7 @@ class BiasTracker:
         while why != kernel.DONE:
             s = self._state[0]
             if why == kernel.ASSESS:
-                rows = self._win[s["w0"]:s["w1"]]
+                rows = self._win[s["w0"]:s["w1"]]  # (the window's arrays are views of them: only its figures last)
                 self.window = assess(rows[:, 0], rows[:, 1:4], rows[:, 4:], self.limits, self._names)
                 s["window_t0"], s["window_still"] = self.window.t_start_s, self.window.still
             elif why == kernel.GROW_WINDOW:

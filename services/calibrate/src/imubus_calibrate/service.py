@@ -296,6 +296,8 @@ def warm(conversion: Conversion, still: StillLimits) -> None:
     conversion.fill(codec.records(raw_payload), codec.records(payload))
     conversion.fill_and_track(raw_payload, payload, 0, tracker)  # nothing is left to do with no samples
     assess(np.arange(2.0), np.ones((2, 3)), np.zeros((2, 2)), still)
+    rows = np.column_stack([np.arange(2.0), np.ones((2, 3)), np.zeros((2, 2))])
+    assess(rows[:, 0], rows[:, 1:4], rows[:, 4:], still)  # a row buffer's columns, as the bias tracker passes them
 
 
 def _reply_json(query: zenoh.Query, key: str, body: dict) -> None:

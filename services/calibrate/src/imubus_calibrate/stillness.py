@@ -15,6 +15,7 @@ mean directions agree form a still run: one position of the device.
 """
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -60,13 +61,44 @@ class Window:
     acc_std_g: tuple[float, float, float]  # std of each acc axis about its trend, g
     acc_norm_g: tuple[float, float]  # smallest and largest |acc|, g
     turn_deg: float  # how far the acc direction turned over the window, deg
-    reasons: tuple[str, ...] = ()  # the failed tests, e.g. 'gyro XZ std 12.3 deg/s > 2'
-    motion: str = ""  # what they show: 'rotating', 'shaking' or 'accelerating'
+    duration_s: float  # the time the window covers, s: n sample periods
+    limits: StillLimits
+    names: tuple[str, ...]  # of the gyro channels
+
+    @cached_property
+    def _failed(self) -> tuple[tuple[str, str, tuple], ...]:
+        """(test, message format, its values) of each failed test: formatted only when a reason is read (the
+        live bias tracker reads whether a window is still ten times a window, its reason once a report)."""
+        lim, (norm_min, norm_max) = self.limits, self.acc_norm_g
+        failed = [("gyro", "gyro {} std {:.3g} deg/s > {:g}", (name, s, lim.gyro_std_dps))
+                  for name, s in zip(self.names, self.gyro_std_dps) if not s < lim.gyro_std_dps]
+        if not self.turn_deg < lim.max_turn_deg:
+            failed.append(("turn", "acc direction turned {:.1f} deg in {:.1f} s, limit {:g}",
+                           (self.turn_deg, self.duration_s, lim.max_turn_deg)))
+        failed += [("acc", "acc {} std {:.3g} g > {:g}", (axis, s, lim.acc_std_g))
+                   for axis, s in zip("xyz", self.acc_std_g) if not s < lim.acc_std_g]
+        worst = max((norm_min, norm_max), key=lambda g: abs(g - 1))
+        if not abs(worst - 1) <= lim.acc_norm_tol_g:
+            failed.append(("norm", "|acc| {:.3f} g outside 1 ± {:g} g", (worst, lim.acc_norm_tol_g)))
+        return tuple(failed)
+
+    @property
+    def reasons(self) -> tuple[str, ...]:
+        """The failed tests, e.g. 'gyro XZ std 12.3 deg/s > 2'."""
+        return tuple(message.format(*values) for _, message, values in self._failed)
+
+    @property
+    def motion(self) -> str:
+        """What the failed tests show: 'rotating', 'shaking' or 'accelerating' ('' when still). The first failed
+        test in this order names it: a rotation the gyro shows spreads the accelerometer too, and a shaking
+        accelerometer makes its own turn figure noisy."""
+        tests = {test for test, _, _ in self._failed}
+        return next((m for test, m in _MOTION_OF if test in tests), "")
 
     @property
     def still(self) -> bool:
         """Whether every test passed."""
-        return not self.reasons
+        return not self._failed
 
     @property
     def reason(self) -> str:
@@ -86,11 +118,6 @@ class Window:
         return float(self.t[0])
 
     @property
-    def duration_s(self) -> float:
-        """Time the window covers, s: n sample periods."""
-        return float(self.t[-1] - self.t[0]) * self.n / max(self.n - 1, 1)
-
-    @property
     def mean_g(self) -> np.ndarray:
         """Mean acceleration (3,), g."""
         return self.acc_g.mean(axis=0)
@@ -104,33 +131,17 @@ class Window:
 
 def assess(t, acc_g, gyro_dps, limits: StillLimits, names=None) -> Window:
     """One window's rest test (t s (n,), acc g (n, 3), gyro deg/s (n, k)); names label the gyro channels."""
-    # Contiguous float64 arrays: the one layout the figures are compiled for (a copy: 48 kB for 1 s at 1 kHz).
-    t = np.ascontiguousarray(t, dtype=float)
-    acc_g, gyro_dps = np.ascontiguousarray(acc_g, dtype=float), np.ascontiguousarray(gyro_dps, dtype=float)
+    # float64, not copied: the bias tracker passes columns of its window's rows (copies were 28 us of 110).
+    t, acc_g, gyro_dps = (np.asarray(x, dtype=float) for x in (t, acc_g, gyro_dps))
     if not len(t) or acc_g.shape != (len(t), 3) or gyro_dps.ndim != 2 or len(gyro_dps) != len(t):
         raise ValueError(f"a rest test needs n > 0 times, (n, 3) acc and (n, k) gyro readings, got {t.shape}, "
                          f"{acc_g.shape} and {gyro_dps.shape}")
-    names = names or [str(i) for i in range(gyro_dps.shape[1])]
+    names = tuple(names or (str(i) for i in range(gyro_dps.shape[1])))
     gyro_std, acc_std = np.empty(gyro_dps.shape[1]), np.empty(3)
     norm_min, norm_max, turn, duration = window_figures(t, acc_g, gyro_dps, gyro_std, acc_std)
-    failed = []  # (reason, test)
-    failed += [(f"gyro {name} std {s:.3g} deg/s > {limits.gyro_std_dps:g}", "gyro")
-               for name, s in zip(names, gyro_std) if not s < limits.gyro_std_dps]
-    if not turn < limits.max_turn_deg:
-        failed.append((f"acc direction turned {turn:.1f} deg in {duration:.1f} s, limit {limits.max_turn_deg:g}",
-                       "turn"))
-    failed += [(f"acc {axis} std {s:.3g} g > {limits.acc_std_g:g}", "acc")
-               for axis, s in zip("xyz", acc_std) if not s < limits.acc_std_g]
-    worst = max((norm_min, norm_max), key=lambda g: abs(g - 1))
-    if not abs(worst - 1) <= limits.acc_norm_tol_g:
-        failed.append((f"|acc| {worst:.3f} g outside 1 ± {limits.acc_norm_tol_g:g} g", "norm"))
-    # The first failed test in this order names the motion: a rotation the gyro shows spreads the
-    # accelerometer too, and a shaking accelerometer makes its own turn figure noisy.
-    tests = {test for _, test in failed}
-    motion = next((m for test, m in _MOTION_OF if test in tests), "")
-    return Window(t=t, acc_g=acc_g, gyro_dps=gyro_dps, gyro_std_dps=tuple(float(s) for s in gyro_std),
-                  acc_std_g=tuple(float(s) for s in acc_std), acc_norm_g=(norm_min, norm_max),
-                  turn_deg=turn, reasons=tuple(r for r, _ in failed), motion=motion)
+    return Window(t=t, acc_g=acc_g, gyro_dps=gyro_dps, gyro_std_dps=tuple(gyro_std.tolist()),
+                  acc_std_g=tuple(acc_std.tolist()), acc_norm_g=(norm_min, norm_max), turn_deg=turn,
+                  duration_s=duration, limits=limits, names=names)
 
 
 def covers(t_first, t_last, n, window_s: float):
