@@ -244,3 +244,15 @@ def test_the_command_line_sets_one_rest_test():
                        ("--still-acc-tol", "g")):
         assert flag in help_text and f", {unit} (else: " in " ".join(help_text.split())
 
+
+
+def test_a_window_of_a_row_buffers_columns_keeps_its_figures_and_reasons_once_the_buffer_moves_on():
+    # The bias tracker assesses columns of its window's rows in place, and reads the reason later.
+    rng = np.random.default_rng(5)
+    rows = np.column_stack([np.arange(500) / 500, rng.normal(0, 0.05, (500, 3)) + [0, 0, 1],
+                            rng.normal(0, 5, (500, 2))])
+    window = assess(rows[:, 0], rows[:, 1:4], rows[:, 4:], StillLimits(), ["XZ", "YZ"])
+    copied = assess(rows[:, 0].copy(), rows[:, 1:4].copy(), rows[:, 4:].copy(), StillLimits(), ["XZ", "YZ"])
+    rows[:] = 0.0  # the buffer moves on before the status reads the reason
+    assert not window.still and window.reason == copied.reason and "gyro XZ std" in window.reason
+    assert window.duration_s == copied.duration_s == pytest.approx(1.0)
