@@ -11,9 +11,7 @@ VERSION = 1
 _HEAD = struct.Struct("<4sBBHI")  # magic, version, kind, record size, record count
 HEADER_SIZE = _HEAD.size
 # The fields every kind's records begin with: seq, t_sensor_ns, t_host_ns, flags (messages._HEADER).
-_T_HOST = struct.Struct("<16xq")
-_T_HOST_OFFSET = 16
-_I64 = struct.Struct("<q")
+_T_HOST, _T_HOST_AT = struct.Struct("<q"), HEADER_SIZE + 16  # the first record's t_host_ns, and where it is
 _SEQ_FLAGS = struct.Struct("<Q16xI")
 _COUNT = struct.Struct("<8xI")
 # A payload no receiver accepts: larger ones are refused unread (a batch of a few seconds at kHz
@@ -62,7 +60,7 @@ def stamped(kind: Kind, records: bytes | memoryview, t_host_ns: int) -> bytearra
     payload = bytearray(_HEAD.pack(MAGIC, VERSION, kind, dtype.itemsize, n))
     payload += records
     if n == 1:
-        _I64.pack_into(payload, HEADER_SIZE + _T_HOST_OFFSET, t_host_ns)
+        _T_HOST.pack_into(payload, _T_HOST_AT, t_host_ns)
     else:
         np.frombuffer(payload, dtype=dtype, offset=HEADER_SIZE)["t_host_ns"] = t_host_ns
     return payload
@@ -150,7 +148,7 @@ def t_host_ns(batch: np.ndarray | bytes | bytearray) -> int | np.ndarray:
     read without numpy (what a stage needs of a message of one sample, for less than a record view costs)."""
     if isinstance(batch, np.ndarray):
         return batch["t_host_ns"]
-    return _T_HOST.unpack_from(batch, HEADER_SIZE)[0] if count(batch) == 1 else records(batch)["t_host_ns"]
+    return _T_HOST.unpack_from(batch, _T_HOST_AT)[0] if count(batch) == 1 else records(batch)["t_host_ns"]
 
 
 def first_seq_and_flags(payload: bytes | bytearray) -> tuple[int, int]:

@@ -11,7 +11,7 @@ from imubus_contract.messages import CALIBRATED, RAW
 
 from .bias_kernel import track
 
-NOT_TRACKED = -1  # calibrate_and_track(): non-finite samples, the bias left for the caller to track
+NOT_TRACKED = -1  # calibrate_payload(): non-finite samples, the bias left for the caller to track
 
 MAX_CHANNELS = 6  # a RAW record's counts
 
@@ -66,23 +66,18 @@ def calibrate_rows(params, add_flags, bias, raw, out):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def calibrate_and_track(params, add_flags, raw, out, state, track_params, win, pend):
-    """calibrate_rows() without a bias, then bias_kernel.track() over out, its gyro corrected in place: a live
-    message's work in one call. (non-finite samples, then track()'s (i, why)); with non-finite samples
-    nothing is tracked (why NOT_TRACKED): the caller drops them first."""
+def calibrate_payload(params, add_flags, raw_payload, payload, state, track_params, win, pend):
+    """calibrate_rows() without a bias of a checked RAW payload's records (bytes) into a CALIBRATED payload (a
+    bytearray) of as many, then bias_kernel.track() over them, their gyro corrected in place: a live message's
+    work in one call. (non-finite samples, then track()'s (i, why)); with non-finite samples nothing is tracked
+    (why NOT_TRACKED): the caller drops them first. The records are viewed here, as an array made in Python for
+    each message costs more than the conversion (a structured view made and freed per message: 25 to 30 us a
+    sample in a live stage)."""
+    raw = np.frombuffer(raw_payload, np.uint8)[HEADER_SIZE:].view(RAW)
+    out = np.frombuffer(payload, np.uint8)[HEADER_SIZE:].view(CALIBRATED)
     non_finite = calibrate_rows(params, add_flags, np.zeros(3), raw, out)
     if non_finite:
         return non_finite, 0, NOT_TRACKED
     gyro = out["gyro"]
     i, why = track(state, track_params, win, pend, out["t_sensor_ns"], 1e9, gyro, out["acc"], gyro, 0)
     return 0, i, why
-
-
-@numba.njit(cache=True, error_model="numpy")
-def calibrate_payload(params, add_flags, raw_payload, payload, state, track_params, win, pend):
-    """calibrate_and_track() of a checked RAW payload's records (bytes) into a CALIBRATED payload (a bytearray) of
-    as many: the records are viewed here, as an array made in Python for each message costs more than the
-    conversion (a structured view made and freed per message: 25 to 30 us a sample in a live stage)."""
-    raw = np.frombuffer(raw_payload, np.uint8)[HEADER_SIZE:].view(RAW)
-    out = np.frombuffer(payload, np.uint8)[HEADER_SIZE:].view(CALIBRATED)
-    return calibrate_and_track(params, add_flags, raw, out, state, track_params, win, pend)
