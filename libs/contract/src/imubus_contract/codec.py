@@ -176,7 +176,8 @@ def decode_many(payloads: list, expected: Kind) -> tuple[np.ndarray, list[str]]:
 
 def payload_of(sample) -> bytes:
     """A Zenoh sample's payload as bytes, refused (CodecError) unread when over MAX_PAYLOAD_BYTES."""
-    size = len(sample.payload)
+    payload = sample.payload  # read once: each read makes a new ZBytes
+    size = len(payload)
     if size > MAX_PAYLOAD_BYTES:
         raise CodecError(f"payload of {size} bytes on {sample.key_expr} is over the {MAX_PAYLOAD_BYTES}-byte limit")
-    return sample.payload.to_bytes()
+    return payload.to_bytes()

@@ -217,21 +217,26 @@ class Service:
         if seen.restarts:
             self.count("input_restarts", seen.restarts)
 
-    def observe_latency(self, t_host_ns: np.ndarray | int) -> None:
-        """Record end-to-end latency from the samples' host receive times (ns; an int for one) to now; ms in the
-        status."""
+    def observe_latency(self, t_host_ns: np.ndarray | int, **counts: int) -> None:
+        """Record end-to-end latency from the samples' host receive times (ns; an int for one) to now (ms in the
+        status), and add counts to the named counters: a stage's bookkeeping of a message in one call and one
+        lock (each call costs a live stage a few us, woken)."""
         now = time.time_ns()
         if not isinstance(t_host_ns, int):
             if len(t_host_ns) != 1:
                 latencies = now - np.asarray(t_host_ns, dtype=np.int64)
                 with self._lock:
                     self._latency_batches.append(latencies)
+                    for name, n in counts.items():
+                        self.counters[name] += n
                 return
             t_host_ns = int(t_host_ns[0])
         # An int for one sample, not a view that would keep the whole message alive until the next report (a
         # message's memory is then used again by the next, still in the caches).
         with self._lock:
             self._latency.append(now - t_host_ns)
+            for name, n in counts.items():
+                self.counters[name] += n
 
     def status(self) -> dict:
         """The current status report as a dict."""

@@ -330,19 +330,22 @@ def run(args: argparse.Namespace, profile: Profile, still: StillLimits, calibrat
             except codec.CodecError as e:
                 svc.drop("decode", str(e))
                 return
+            sent = False
             try:
-                svc.count("samples_in", n_in)
                 payload, n = cal.process(raw, n_in)
                 if n:
                     if not started:
                         codec.records(payload)["flags"][0] |= messages.RESTART  # this stream begins here
                         started = True
                     pub.put(payload)
-                    svc.count("samples_out", n)
-                    svc.observe_latency(codec.t_host_ns(payload))
+                    svc.observe_latency(codec.t_host_ns(payload), samples_in=n_in, samples_out=n)
+                    sent = True
                     cal.finish()
             except Exception as e:  # keep serving; the failure is counted and logged
                 svc.drop("internal", f"{type(e).__name__}: {e}", n_in)
+            finally:
+                if not sent:  # counted with the latency otherwise
+                    svc.count("samples_in", n_in)
 
         def on_calibration(query: zenoh.Query) -> None:
             svc.count("queries_calibration")

@@ -165,17 +165,17 @@ class Pipeline:
     def fuse(self, batch, n: int) -> None:
         """Fuse n CALIBRATED records (an array, or a checked payload) now, in the caller's thread, and count them
         (the one algorithm of a service)."""
-        try:
-            if self.state == "running":
-                self._process(batch if n <= MOST_ATTITUDE else attitude.as_array(batch), n)
-            else:
-                self.svc.drop(f"{self.name}_disabled", f"{self.name} is disabled: {self.last_error}", n)
-        finally:
-            self.svc.count("samples", n)
-            self.svc.count("batches")
+        if self.state != "running":
+            self.svc.drop(f"{self.name}_disabled", f"{self.name} is disabled: {self.last_error}", n)
+        elif self._process(batch if n <= MOST_ATTITUDE else attitude.as_array(batch), n,
+                           counts={"samples": n, "batches": 1}):
+            return  # counted with the latency
+        self.svc.count("samples", n)
+        self.svc.count("batches")
 
-    def _process(self, batch, n: int, batches: int = 1) -> None:
-        """Fuse n CALIBRATED samples (an array, or a payload of at most MOST_ATTITUDE) and publish their attitude."""
+    def _process(self, batch, n: int, batches: int = 1, counts: dict | None = None) -> bool:
+        """Fuse n CALIBRATED samples (an array, or a payload of at most MOST_ATTITUDE) and publish their attitude;
+        whether they were (then counts, {name: n}, are added to the service's counters with their latency)."""
         first = not self.batches
         for a in range(0, n, MOST_ATTITUDE):  # one payload, unless a worker merged more than one holds
             part = batch[a:a + MOST_ATTITUDE] if n > MOST_ATTITUDE else batch
@@ -184,7 +184,7 @@ class Pipeline:
                 self.runner.fuse(part, payload)  # filled in place
             except Exception as e:  # the algorithm's own fault: it must not take the service down
                 self._failed(n - a, e)
-                return
+                return False
             if self._gap or first:
                 flags = codec.records(payload)["flags"]
                 if self._gap:
@@ -194,9 +194,11 @@ class Pipeline:
                     flags[0] |= RESTART  # this stream begins here
                     first = False
             self.publisher.put(payload)
-        self.svc.observe_latency(codec.t_host_ns(batch))
         self.samples += n
         self.batches += batches
+        # After the pipeline's own figures, as Handoff counts: a status that shows the samples counted shows them here.
+        self.svc.observe_latency(codec.t_host_ns(batch), **(counts or {}))
+        return True
 
     def _failed(self, n: int, error: Exception) -> None:
         """Count and log the failure of n samples; restart the algorithm from reset, or disable it after
