@@ -6,6 +6,7 @@ digital boards R = (counts - zero) / counts_per_unit.
 
 import numpy as np
 from imubus_contract import codec, messages
+from imubus_contract.compiled import entry
 from imubus_contract.units import DEG, STANDARD_GRAVITY
 
 from .calibration import Calibration
@@ -70,6 +71,7 @@ class Conversion:
         # The kernel's constants, one record made once, and its per-call arguments that do not change.
         self._params = _params(self)
         self._z_absent = 0 if self.has_z else messages.GYRO_Z_ABSENT
+        self._live = None  # calibrate_payload's compiled entry for a live message (fill_and_track)
         self._no_bias = np.zeros(3)
 
     @property
@@ -171,8 +173,13 @@ class Conversion:
         them, then corrects what is left. What is left, a function to call before the tracker takes more, is the
         tracker's Python part (a rest window to assess) once every record is written: the payload can be sent
         first."""
-        non_finite, i, why = calibrate_payload(self._params, self._z_absent | extra_flags, raw_payload, payload,
-                                               *tracker.kernel_args)
+        args = (self._params, self._z_absent | extra_flags, raw_payload, payload, *tracker.kernel_args)
+        if type(raw_payload) is bytes and type(payload) is bytearray:  # a live message: the types entry() is for
+            if self._live is None:
+                self._live = entry(calibrate_payload, *args)
+            non_finite, i, why = self._live(*args)
+        else:
+            non_finite, i, why = calibrate_payload(*args)
         if non_finite or why == DONE:
             return non_finite, None
 

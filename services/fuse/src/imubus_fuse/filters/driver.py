@@ -39,6 +39,7 @@ from typing import ClassVar
 import numba
 import numpy as np
 from imubus_contract import codec
+from imubus_contract.compiled import entry
 from imubus_contract.codec import HEADER_SIZE
 from imubus_contract.messages import (ACC_IGNORED, ACC_SATURATED, ATTITUDE, CALIBRATED, GAP, GYRO_SATURATED,
                                       GYRO_SKIPPED, GYRO_Z_ABSENT, HAS_BIAS, INPUT_REJECTED, RESTART,
@@ -347,6 +348,7 @@ class KernelFilter(Filter):
         self._out_flat = self._out.view(np.float64)
         self._kept = (UP, IDENTITY, ((0.0, 0.0, 0.0) if self.has_bias else None))  # up, quaternion, bias
         self._stale = False  # _kept is older than the last sample's outputs in _out
+        self._live = None  # _records' compiled entry for a live message (fuse_records), for the records above
         # Load the compiled loop now (no samples: nothing changes), not when the first sample arrives.
         type(self)._loop(self._s, self._flat, self._fresh, self._p, self._in[:0], self._out[:0], self._counts)
 
@@ -415,8 +417,13 @@ class KernelFilter(Filter):
         n = codec.count(src)
         # One sample, as live at 1 kHz: the filter's own scratch records, no allocation.
         inp, res = (self._in, self._out) if n == 1 else (np.empty(n, dtype=SAMPLE), np.empty(n, dtype=OUTPUT))
-        last, t = type(self)._records(self._s, self._flat, self._fresh, self._p, src, inp, res, out, self._counts,
-                                      t_last, before)
+        args = (self._s, self._flat, self._fresh, self._p, src, inp, res, out, self._counts, t_last, before)
+        if type(src) is bytes and type(out) is bytearray:  # a live message: the types entry() is for
+            if self._live is None:
+                self._live = entry(type(self)._records, *args)
+            last, t = self._live(*args)
+        else:
+            last, t = type(self)._records(*args)
         if n and last != NOT_FUSED:
             self._keep(None if n == 1 else res[-1])
         return last, t

@@ -5,6 +5,7 @@ import struct
 import numpy as np
 from imubus_contract import codec
 from imubus_contract.codec import HEADER_SIZE
+from imubus_contract.compiled import entry
 from imubus_contract.messages import ACC_SATURATED, GYRO_SATURATED, INPUT_REJECTED, RESTART
 
 from . import driver
@@ -35,7 +36,8 @@ class LibraryFilter(Filter):
         self._in_flat = self._in.view(np.float64)
         # Load the compiled guard now, not when the first sample arrives: an all-untrusted sample
         # that nothing initialised waits, and no batch at all, change and count nothing.
-        driver.decide_one(self._in, False, self.params.max_dt, self.has_bias, self._counts)
+        self._decide_one = entry(driver.decide_one, self._in, False, self.params.max_dt, self.has_bias, self._counts)
+        self._give = None  # driver.give_payload's compiled entry for a live message (fuse_message)
         empty = np.zeros(0, dtype=np.int64)
         driver.decide(self._in[:0], False, self.params.max_dt, self.has_bias, self._counts, empty, np.zeros(0), empty)
 
@@ -58,8 +60,8 @@ class LibraryFilter(Filter):
     def update(self, gyro, acc, dt: float, acc_trusted: bool = True, gyro_trusted: bool = True) -> int:
         # run_samples on one sample without building arrays: the cost of one live sample.
         self._in_flat[:] = (gyro[0], gyro[1], gyro[2], acc[0], acc[1], acc[2], dt, acc_trusted, gyro_trusted)
-        action, dt_eff, flags = driver.decide_one(self._in, self._initialised, self.params.max_dt, self.has_bias,
-                                                  self._counts)
+        action, dt_eff, flags = self._decide_one(self._in, self._initialised, self.params.max_dt, self.has_bias,
+                                                 self._counts)
         if action != driver.REJECT:
             self._initialised = action >= driver.INIT
         return self._one(action, gyro if gyro_trusted else None, acc if acc_trusted else None, dt_eff, flags)
@@ -75,7 +77,12 @@ class LibraryFilter(Filter):
         out_flags = self.update((gx, gy, gz), (ax, ay, az), (t - t_last) * 1e-9, not flags & ACC_SATURATED,
                                 not flags & GYRO_SATURATED)
         self._row[:] = self._q + self._up + (self._bias or _NO_BIAS)
-        driver.give_payload(out, src, self._row, out_flags)
+        if type(src) is bytes and type(out) is bytearray:  # a live message: the types entry() is for
+            if self._give is None:
+                self._give = entry(driver.give_payload, out, src, self._row, out_flags)
+            self._give(out, src, self._row, out_flags)
+        else:
+            driver.give_payload(out, src, self._row, out_flags)
         return (-1, t_last) if out_flags & INPUT_REJECTED else (0, t)
 
     def run_samples(self, inp) -> Batch:
