@@ -9,7 +9,8 @@ Zenoh hops, run one after the other on loopback as peers with multicast off, mee
 rendezvous this script's own session listens on. Latency of a sample = time.time_ns() on arrival
 here - its t_host_ns. The first --warmup seconds of data are discarded. CPU per sample is the
 chain's processes' user + system time over the measurement window (from /proc), per sample. With
---rounds N the chains take turns N times and each one's figures are pooled over its rounds.
+--rounds N the chains take turns N times, in reverse order every other round, and each one's figures
+are pooled over its rounds.
 
 With --secure, both chains run once more as clients of a secured router (TLS, user/password
 authentication, access control: `imubus secure init`), held by this script's session, with the
@@ -267,13 +268,13 @@ def measure(name: str, build, args, secure_dir: Path | None = None) -> tuple | s
 
 
 def measure_rounds(chains: list, args, secure_dir: Path | None = None, suffix: str = "") -> list[Result]:
-    """Each chain --rounds times, the chains taking turns (a machine whose speed drifts over the run then
-    slows them alike); their pooled results."""
+    """Each chain --rounds times, the chains taking turns, in reverse order every other round (a machine whose
+    speed drifts over the run then slows them alike); their pooled results."""
     rounds: dict[str, list] = {name + suffix: [] for name, _ in chains}
     for k in range(args.rounds):
         if args.rounds > 1:
             log(f"round {k + 1} of {args.rounds}")
-        for name, build in chains:
+        for name, build in (chains if k % 2 == 0 else chains[::-1]):
             rounds[name + suffix].append(measure(name + suffix, build, args, secure_dir))
     return [Result.of(name, windows) for name, windows in rounds.items()]
 

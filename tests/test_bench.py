@@ -1,5 +1,6 @@
 """The latency benchmark runs both chains end to end and reports every sample, none lost."""
 
+import argparse
 import re
 import subprocess
 import sys
@@ -33,6 +34,14 @@ def test_rounds_are_pooled_and_seq_counted_per_round():
     assert r.cpu_us == pytest.approx(0.1 / 198 * 1e6)
     assert r.stages["relay"] == pytest.approx((0.06 / 198 * 1e6, 0.03))  # us a sample, share of a core
     assert latency.Result.of("bare", [first, "no data within 30 s"]).error == "no data within 30 s"
+
+
+def test_rounds_take_turns_in_reverse_order_every_other_round(monkeypatch):
+    # A drift over the run (a machine slowing down) then weighs on both chains alike.
+    order = []
+    monkeypatch.setattr(latency, "measure", lambda name, *_: order.append(name) or "skipped")
+    latency.measure_rounds([("pipeline", None), ("bare", None)], argparse.Namespace(rounds=3))
+    assert order == ["pipeline", "bare", "bare", "pipeline", "pipeline", "bare"]
 
 
 def test_latency_bench_short_run_plain_and_secure():
