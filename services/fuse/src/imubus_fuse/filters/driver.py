@@ -39,8 +39,8 @@ from typing import ClassVar
 import numba
 import numpy as np
 from imubus_contract import codec
-from imubus_contract.compiled import entry
 from imubus_contract.codec import HEADER_SIZE
+from imubus_contract.compiled import entry
 from imubus_contract.messages import (ACC_IGNORED, ACC_SATURATED, ATTITUDE, CALIBRATED, GAP, GYRO_SATURATED,
                                       GYRO_SKIPPED, GYRO_Z_ABSENT, HAS_BIAS, INPUT_REJECTED, RESTART,
                                       ZERO_RATE_UNCALIBRATED)
