@@ -235,8 +235,8 @@ class Filter:
 
 
 def unit_quat_and_up(q) -> tuple[tuple, tuple]:
-    """A library's quaternion (any precision) renormalised in double, and its up, R(q)ᵀ·[0, 0, 1]."""
-    w, x, y, z = float(q[0]), float(q[1]), float(q[2]), float(q[3])
+    """A library's quaternion (a numpy array, any precision) renormalised in double, and its up, R(q)ᵀ·[0, 0, 1]."""
+    w, x, y, z = q.tolist()  # one call: four indexings cost a live sample more
     n = math.sqrt(w * w + x * x + y * y + z * z)
     w, x, y, z = w / n, x / n, y / n, z / n
     ux, uy, uz = 2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z

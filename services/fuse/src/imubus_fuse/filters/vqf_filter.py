@@ -49,7 +49,7 @@ class Vqf(LibraryFilter):
         self._vqf = None
         self._ts = 0.0
         self._pending = None  # the initialising reading, fed once the sample time is known
-        self._buf = np.empty(3)
+        self._gyr, self._acc = np.empty(3), np.empty(3)  # what the library takes: filled, not made, each sample
 
     def _initialise(self, acc) -> None:
         a = _acc(acc)
@@ -81,16 +81,20 @@ class Vqf(LibraryFilter):
     def _step(self, gyro, acc, dt) -> int:
         if self._vqf is None:
             self._create(dt)
-        buf = self._buf  # (numpy arrays the library takes; filled, not created, on every sample)
+        g, a = self._gyr, self._acc
         if gyro is not None:
             k = dt / self._ts
-            buf[0], buf[1], buf[2] = gyro[0] * k, gyro[1] * k, gyro[2] * k
-            self._vqf.updateGyr(buf)
+            g[0], g[1], g[2] = gyro[0] * k, gyro[1] * k, gyro[2] * k
         if acc is not None:
             norm = math.hypot(acc[0], acc[1], acc[2])
             k = TINY_ACC / norm if norm < TINY_ACC else 1.0
-            buf[0], buf[1], buf[2] = acc[0] * k, acc[1] * k, acc[2] * k
-            self._vqf.updateAcc(buf)
+            a[0], a[1], a[2] = acc[0] * k, acc[1] * k, acc[2] * k
+        if gyro is not None and acc is not None:
+            self._vqf.update(g, a)  # updateGyr then updateAcc, in one call: the usual sample
+        elif gyro is not None:
+            self._vqf.updateGyr(g)
+        elif acc is not None:
+            self._vqf.updateAcc(a)
         self._publish()
         return 0
 
