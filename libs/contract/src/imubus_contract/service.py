@@ -222,19 +222,15 @@ class Service:
         status), and add counts to the named counters: a stage's bookkeeping of a message in one call and one
         lock (each call costs a live stage a few us, woken)."""
         now = time.time_ns()
-        if not isinstance(t_host_ns, int):
-            if len(t_host_ns) != 1:
-                latencies = now - np.asarray(t_host_ns, dtype=np.int64)
-                with self._lock:
-                    self._latency_batches.append(latencies)
-                    for name, n in counts.items():
-                        self.counters[name] += n
-                return
-            t_host_ns = int(t_host_ns[0])
-        # An int for one sample, not a view that would keep the whole message alive until the next report (a
-        # message's memory is then used again by the next, still in the caches).
+        one = isinstance(t_host_ns, int) or len(t_host_ns) == 1
+        if one:
+            # An int for one sample, not a view that would keep the whole message alive until the next report (a
+            # message's memory is then used again by the next, still in the caches).
+            latency = now - (t_host_ns if isinstance(t_host_ns, int) else int(t_host_ns[0]))
+        else:
+            latency = now - np.asarray(t_host_ns, dtype=np.int64)
         with self._lock:
-            self._latency.append(now - t_host_ns)
+            (self._latency if one else self._latency_batches).append(latency)
             for name, n in counts.items():
                 self.counters[name] += n
 
