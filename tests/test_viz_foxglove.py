@@ -1,6 +1,7 @@
 """viz --mode foxglove: a real pipeline served over the Foxglove WebSocket protocol, read by a plain client."""
 
 import json
+import re
 import struct
 import subprocess
 import sys
@@ -14,6 +15,18 @@ websockets = pytest.importorskip("websockets.sync.client")
 
 SUBPROTOCOL = "foxglove.sdk.v1"  # what foxglove-sdk 0.30 speaks (it refuses the older foxglove.websocket.v1)
 MESSAGE_DATA = 0x01  # binary opcode: u8 op, u32 subscription id, u64 log time (ns), payload
+UNKNOWN_CHANNEL = re.compile(r"Unknown channel ID: (\d+)")  # the server's status message for an early subscription
+
+
+def subscribe(ws, subs: dict[int, dict]) -> None:
+    """Subscribe with ids subs' keys to the channels of its values."""
+    wanted = [{"id": i, "channelId": c["id"]} for i, c in subs.items()]
+    ws.send(json.dumps({"op": "subscribe", "subscriptions": wanted}))
+
+
+def status_text(frame: str) -> str:
+    """The message of a server's status message, or "" for any other JSON message."""
+    return str(json.loads(frame).get("message", ""))
 
 
 def protobuf_fields(b: bytes) -> dict[int, list]:
@@ -54,16 +67,22 @@ def test_the_pipeline_is_served_to_a_foxglove_client(tmp_path):
             assert by_topic["/status"]["schemaName"] == "foxglove.Log"
             assert by_topic["/calibrated"]["encoding"] == "json"
             subs = {i: by_topic[t] for i, t in enumerate(sorted(wanted))}
-            ws.send(json.dumps({"op": "subscribe",
-                                "subscriptions": [{"id": i, "channelId": c["id"]} for i, c in subs.items()]}))
+            subscribe(ws, subs)
             got: dict[str, list] = {t: [] for t in wanted}
-            t_start = time.monotonic()
+            t_start, retried = time.monotonic(), 0
             while time.monotonic() - t_start < 3.0 or not all(got.values()):
                 assert time.monotonic() < deadline + 20, {t: len(v) for t, v in got.items()}
                 frame = ws.recv(timeout=10)
                 if isinstance(frame, bytes) and frame[0] == MESSAGE_DATA:
                     sub, log_ns = struct.unpack_from("<IQ", frame, 1)
                     got[subs[sub]["topic"]].append((time.monotonic(), log_ns, frame[13:], time.time_ns()))
+                elif isinstance(frame, str) and (unknown := UNKNOWN_CHANNEL.fullmatch(status_text(frame))):
+                    # The SDK sends a channel's advertisement before it takes subscriptions to it, so a client
+                    # that answers at once can be early, and is told so: it asks again.
+                    retried += 1
+                    assert retried <= 20, "the server keeps refusing a channel it advertised"
+                    time.sleep(0.05)
+                    subscribe(ws, {i: c for i, c in subs.items() if c["id"] == int(unknown[1])})
     finally:
         rc, out, err = stop_service(proc, timeout=20)
         print(err[-5000:])  # shown when the test fails: what the services said
