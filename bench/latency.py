@@ -1,16 +1,16 @@
 """End-to-end latency of the imubus pipeline against bare Zenoh hops, measured in one run.
 
-  python bench/latency.py [--rate 200] [--seconds 10] [--rounds 1] [--batch 1] [--secure]
+  python bench/latency.py [--rate 200] [--seconds 10] [--rounds 3] [--batch 1] [--secure]
 
-Chain "pipeline": acquire (simulator) -> calibrate -> fuse (--algorithm, the default one unless
-told), each a real process, and this script subscribed to its attitude key. Chain "bare": bench/zenoh_hop.py as a source and two
-pass-through relays, and this script subscribed to the last relay's key. Both chains make three
-Zenoh hops, run one after the other on loopback as peers with multicast off, meeting at a
-rendezvous this script's own session listens on. Latency of a sample = time.time_ns() on arrival
-here - its t_host_ns. The first --warmup seconds of data are discarded. CPU per sample is the
-chain's processes' user + system time over the measurement window (from /proc), per sample. With
---rounds N the chains take turns N times, in reverse order every other round, and each one's figures
-are pooled over its rounds.
+Chain "pipeline": acquire (simulator) -> calibrate -> fuse (--algorithm, the default one unless told),
+each a real process, and this script subscribed to its attitude key. Chain "bare": bench/zenoh_hop.py as
+a source and two pass-through relays, and this script subscribed to the last relay's key. Both chains
+make three Zenoh hops, run one after the other on loopback as peers with multicast off, meeting at a
+rendezvous this script's own session listens on. Latency of a sample = time.time_ns() on arrival here -
+its t_host_ns. The first --warmup seconds of data are discarded. CPU per sample is the chain's
+processes' user + system time over the measurement window (from /proc), per sample. With --rounds N the
+chains take turns N times, in reverse order every other round, and each one's figures are pooled over
+its rounds; the lowest and highest ratio of a round are printed beside the pooled one.
 
 With --secure, both chains run once more as clients of a secured router (TLS, user/password
 authentication, access control: `imubus secure init`), held by this script's session, with the
@@ -96,6 +96,7 @@ class Result:
     max_ms: float = float("nan")
     cpu_us: float = float("nan")  # CPU of the chain's processes per sample, µs
     stages: dict = field(default_factory=dict)  # process name -> (µs per sample, share of one core)
+    per_round: list = field(default_factory=list)  # (p50 ms, p99 ms, cpu µs per sample) of each round
     error: str | None = None
 
     @classmethod
@@ -113,8 +114,10 @@ class Result:
         cpu_s = {proc: sum(r[2][proc] for r in rounds) for proc in rounds[0][2]}
         seconds = sum(r[3] for r in rounds)
         stages = {proc: (c / ms.size * 1e6, c / seconds) for proc, c in cpu_s.items()}
+        per_round = [(*np.percentile(lat / 1e6, [50, 99]).tolist(), sum(cpu.values()) / lat.size * 1e6)
+                     for _, lat, cpu, _ in rounds if lat.size]
         return cls(name, int(ms.size), lost, float(p50), float(p99), float(ms.max()),
-                   sum(cpu_s.values()) / ms.size * 1e6, stages)
+                   sum(cpu_s.values()) / ms.size * 1e6, stages, per_round)
 
 
 def cpu_seconds(pid: int) -> float:
@@ -331,7 +334,11 @@ def table(results: list[Result], args) -> str:
             x, y = by_name[a], by_name[b]
             lines.append(f"{'ratio':<14}{'':>9}{'':>6}{x.p50_ms / y.p50_ms:>9.2f}x{x.p99_ms / y.p99_ms:>9.2f}x"
                          f"{'':>10}{x.cpu_us / y.cpu_us:>9.2f}x  ({what})")
+            if len(x.per_round) > 1 and len(x.per_round) == len(y.per_round):
+                lines.append(per_round_spread(x.per_round, y.per_round))
     lines.append("cpu us: CPU of the chain's three processes per sample (user + system)")
+    if args.rounds > 1:
+        lines.append("per round: the lowest and highest ratio of the chains' figures in the same round")
     lines.append("")
     lines.append(f"{'chain':<14}{'stage':<12}{'us/sample':>11}{'% of a core':>13}{'core-bound Hz':>15}")
     for r in results:
@@ -348,6 +355,15 @@ def table(results: list[Result], args) -> str:
     return "\n".join(lines)
 
 
+def per_round_spread(a: list, b: list) -> str:
+    """The table line of the lowest and highest ratio of a's figures to b's, round by round (Result.per_round):
+    how far the pooled ratio can be trusted on this machine."""
+    r = np.array(a) / np.array(b)
+    lo, hi = r.min(axis=0), r.max(axis=0)
+    spread = (f"{what} {x:.2f}-{y:.2f}x" for what, x, y in zip(("p50", "p99", "cpu"), lo, hi))
+    return f"{'  per round':<29}" + "  ".join(spread)
+
+
 def _default_algorithm() -> str:
     from imubus_fuse.cli import DEFAULT_ALGORITHM
 
@@ -361,9 +377,9 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate", type=float, default=200.0, metavar="HZ", help="sample rate of both sources")
     p.add_argument("--seconds", type=float, default=10.0, help="measurement time per chain and round, after the "
                                                                    "warm-up")
-    p.add_argument("--rounds", type=int, default=1, metavar="N",
+    p.add_argument("--rounds", type=int, default=3, metavar="N",
                    help="measure the chains N times, taking turns, and pool the figures: on a machine whose speed "
-                        "drifts (a shared host), the ratios move less")
+                        "drifts (a shared host), the ratios move less; the table shows how far they moved")
     p.add_argument("--batch", type=int, default=1, metavar="N", help="samples per published payload")
     p.add_argument("--warmup", type=float, default=1.0, metavar="SECONDS",
                    help="data discarded after the first sample arrives")

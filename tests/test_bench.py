@@ -33,7 +33,19 @@ def test_rounds_are_pooled_and_seq_counted_per_round():
     assert r.p50_ms == pytest.approx(1.0) and r.max_ms == pytest.approx(3.0)
     assert r.cpu_us == pytest.approx(0.1 / 198 * 1e6)
     assert r.stages["relay"] == pytest.approx((0.06 / 198 * 1e6, 0.03))  # us a sample, share of a core
+    assert r.per_round == [pytest.approx((1.0, 1.0, 0.03 / 100 * 1e6)), pytest.approx((3.0, 3.0, 0.07 / 98 * 1e6))]
     assert latency.Result.of("bare", [first, "no data within 30 s"]).error == "no data within 30 s"
+
+
+def test_the_table_shows_how_far_the_ratio_moved_from_round_to_round():
+    pipeline = latency.Result("pipeline", 300, 0, 1.2, 2.0, 3.0, 500.0,
+                              per_round=[(1.0, 2.0, 400.0), (1.5, 2.0, 600.0)])  # p50 ms, p99 ms, cpu us
+    bare = latency.Result("bare", 300, 0, 1.0, 1.0, 2.0, 400.0, per_round=[(1.0, 1.0, 400.0), (1.0, 1.6, 400.0)])
+    args = argparse.Namespace(rate=200.0, seconds=1.0, rounds=2, warmup=0.0, batch=1)
+    ratio, spread = [line.split() for line in latency.table([pipeline, bare], args).splitlines()
+                     if line.startswith(("ratio", "  per round"))]
+    assert ratio == ["ratio", "1.20x", "2.00x", "1.25x", "(pipeline", "/", "bare)"]
+    assert spread == ["per", "round", "p50", "1.00-1.50x", "p99", "1.25-2.00x", "cpu", "1.00-1.50x"]
 
 
 def test_rounds_take_turns_in_reverse_order_every_other_round(monkeypatch):
@@ -46,7 +58,7 @@ def test_rounds_take_turns_in_reverse_order_every_other_round(monkeypatch):
 
 def test_latency_bench_short_run_plain_and_secure():
     run = subprocess.run([sys.executable, str(ROOT / "bench" / "latency.py"), "--rate", "200", "--seconds", "1",
-                          "--warmup", "0.5", "--device", "benchtest", "--secure"],
+                          "--rounds", "1", "--warmup", "0.5", "--device", "benchtest", "--secure"],
                          capture_output=True, text=True, timeout=180)
     assert run.returncode == 0, run.stderr[-3000:]
     rows = {m.group(1): m.groups()[1:] for m in
