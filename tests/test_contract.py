@@ -204,8 +204,8 @@ def test_status_latency_covers_every_sample_of_batches_of_one_and_of_many(monkey
     monkeypatch.setattr(service.time, "time_ns", lambda: 10_000_000)
     one, many = empty(Kind.CALIBRATED, 1), empty(Kind.CALIBRATED, 3)
     one["t_host_ns"], many["t_host_ns"] = 9_000_000, [8_000_000, 7_000_000, 6_000_000]
-    svc.observe_latency(one["t_host_ns"], samples=1, batches=1)
-    svc.observe_latency(many["t_host_ns"], samples=3, batches=1)
+    svc.observe_latency(one["t_host_ns"], (("samples", 1), ("batches", 1)))
+    svc.observe_latency(many["t_host_ns"], (("samples", 3), ("batches", 1)))
     many["t_host_ns"] = 0  # what was observed is kept, not the message it came from
     status = svc.status()
     latency = status["latency_ms"]

@@ -217,10 +217,10 @@ class Service:
         if seen.restarts:
             self.count("input_restarts", seen.restarts)
 
-    def observe_latency(self, t_host_ns: np.ndarray | int, **counts: int) -> None:
+    def observe_latency(self, t_host_ns: np.ndarray | int, counts: tuple[tuple[str, int], ...] = ()) -> None:
         """Record end-to-end latency from the samples' host receive times (ns; an int for one) to now (ms in the
-        status), and add counts to the named counters: a stage's bookkeeping of a message in one call and one
-        lock (each call costs a live stage a few us, woken)."""
+        status), and add counts, (counter name, n) pairs, to the counters: a stage's bookkeeping of a message in
+        one call and one lock (each call costs a live stage a few us woken, and keyword counts about 5 more)."""
         now = time.time_ns()
         one = isinstance(t_host_ns, int) or len(t_host_ns) == 1
         if one:
@@ -231,7 +231,7 @@ class Service:
             latency = now - np.asarray(t_host_ns, dtype=np.int64)
         with self._lock:
             (self._latency if one else self._latency_batches).append(latency)
-            for name, n in counts.items():
+            for name, n in counts:
                 self.counters[name] += n
 
     def status(self) -> dict:

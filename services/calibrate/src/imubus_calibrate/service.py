@@ -90,7 +90,8 @@ class LiveCalibration:
         no array is made unless something is wrong: the compiled call reads and writes the payloads. Call
         finish() once the payload is sent."""
         with self._lock:
-            self._catch_up()
+            if self._rest is not None:  # tested first: even a call that does nothing costs a live stage, woken
+                self._catch_up()
             measuring = self.zero_rate_state == "measuring"
             if measuring:
                 self._measure(codec.records(raw_payload))
@@ -114,7 +115,8 @@ class LiveCalibration:
                 if tracking:
                     self.tracker.correct(out)
             if tracking:
-                self._log_bias_state()
+                if self.tracker.state != self._bias_state:
+                    self._log_bias_state()
             elif self.tracker is not None:
                 codec.records(payload)["gyro"] -= self.tracker.bias  # held while the zero rate is measured
         return payload, n
@@ -123,8 +125,9 @@ class LiveCalibration:
         """What process() left of the bias tracker's work until its payload was sent (a rest window's assessment:
         0.1 to 0.2 ms every tenth of a window, which would have held that sample back); process() does it first
         if it was not."""
-        with self._lock:
-            self._catch_up()
+        if self._rest is not None:  # only process() sets it, and the caller runs the two in turn: no lock to see it
+            with self._lock:
+                self._catch_up()
 
     def _catch_up(self) -> None:
         if self._rest is not None:
@@ -338,7 +341,7 @@ def run(args: argparse.Namespace, profile: Profile, still: StillLimits, calibrat
                         codec.records(payload)["flags"][0] |= messages.RESTART  # this stream begins here
                         started = True
                     pub.put(payload)
-                    svc.observe_latency(codec.t_host_ns(payload), samples_in=n_in, samples_out=n)
+                    svc.observe_latency(codec.t_host_ns(payload), (("samples_in", n_in), ("samples_out", n)))
                     sent = True
                     cal.finish()
             except Exception as e:  # keep serving; the failure is counted and logged

@@ -168,14 +168,14 @@ class Pipeline:
         if self.state != "running":
             self.svc.drop(f"{self.name}_disabled", f"{self.name} is disabled: {self.last_error}", n)
         elif self._process(batch if n <= MOST_ATTITUDE else attitude.as_array(batch), n,
-                           counts={"samples": n, "batches": 1}):
+                           counts=(("samples", n), ("batches", 1))):
             return  # counted with the latency
         self.svc.count("samples", n)
         self.svc.count("batches")
 
-    def _process(self, batch, n: int, batches: int = 1, counts: dict | None = None) -> bool:
+    def _process(self, batch, n: int, batches: int = 1, counts: tuple = ()) -> bool:
         """Fuse n CALIBRATED samples (an array, or a payload of at most MOST_ATTITUDE) and publish their attitude;
-        whether they were (then counts, {name: n}, are added to the service's counters with their latency)."""
+        whether they were (then counts, (name, n) pairs, are added to the service's counters with their latency)."""
         first = not self.batches
         for a in range(0, n, MOST_ATTITUDE):  # one payload, unless a worker merged more than one holds
             part = batch[a:a + MOST_ATTITUDE] if n > MOST_ATTITUDE else batch
@@ -197,7 +197,7 @@ class Pipeline:
         self.samples += n
         self.batches += batches
         # After the pipeline's own figures, as Handoff counts: a status that shows the samples counted shows them here.
-        self.svc.observe_latency(codec.t_host_ns(batch), **(counts or {}))
+        self.svc.observe_latency(codec.t_host_ns(batch), counts)
         return True
 
     def _failed(self, n: int, error: Exception) -> None:
