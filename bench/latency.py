@@ -10,7 +10,9 @@ rendezvous this script's own session listens on. Latency of a sample = time.time
 its t_host_ns. The first --warmup seconds of data are discarded. CPU per sample is the chain's
 processes' user + system time over the measurement window (from /proc), per sample. With --rounds N the
 chains take turns N times, in reverse order every other round, and each one's figures are pooled over
-its rounds; the lowest and highest ratio of a round are printed beside the pooled one.
+its rounds; the lowest and highest ratio of a round are printed beside the pooled one. With --hops this
+script also subscribes to the keys the first two hops publish on and prints what each hop adds: in the
+median, at p99 and on average in the slowest 1 % of samples (late at every hop at once: the host stalled).
 
 With --secure, both chains run once more as clients of a secured router (TLS, user/password
 authentication, access control: `imubus secure init`), held by this script's session, with the
@@ -97,27 +99,51 @@ class Result:
     cpu_us: float = float("nan")  # CPU of the chain's processes per sample, µs
     stages: dict = field(default_factory=dict)  # process name -> (µs per sample, share of one core)
     per_round: list = field(default_factory=list)  # (p50 ms, p99 ms, cpu µs per sample) of each round
+    hops: tuple = ()  # with --hops: (p50, p99, mean in the slowest 1 %) of each hop's latency, ms
     error: str | None = None
 
     @classmethod
     def of(cls, name: str, rounds: list) -> "Result":
-        """The figures of a chain's rounds pooled: each round a (seq, latency ns, CPU s per process, seconds)
-        window, or why it failed."""
+        """The figures of a chain's rounds pooled: each round a (seq, latency ns, CPU s per process, seconds,
+        each hop's latency ns or None) window, or why it failed."""
         failed = [r for r in rounds if isinstance(r, str)]
         if failed:
             return cls(name, error=failed[0])
-        ms = np.concatenate([lat for _, lat, _, _ in rounds]) / 1e6
+        ms = np.concatenate([lat for _, lat, *_ in rounds]) / 1e6
         if ms.size == 0:
             return cls(name, error="no samples in the measurement window")
         p50, p99 = np.percentile(ms, [50, 99])
-        lost = sum(int(seq.max() - seq.min() + 1 - np.unique(seq).size) for seq, _, _, _ in rounds if seq.size)
+        lost = sum(int(seq.max() - seq.min() + 1 - np.unique(seq).size) for seq, *_ in rounds if seq.size)
         cpu_s = {proc: sum(r[2][proc] for r in rounds) for proc in rounds[0][2]}
         seconds = sum(r[3] for r in rounds)
         stages = {proc: (c / ms.size * 1e6, c / seconds) for proc, c in cpu_s.items()}
         per_round = [(*np.percentile(lat / 1e6, [50, 99]).tolist(), sum(cpu.values()) / lat.size * 1e6)
-                     for _, lat, cpu, _ in rounds if lat.size]
+                     for _, lat, cpu, *_ in rounds if lat.size]
         return cls(name, int(ms.size), lost, float(p50), float(p99), float(ms.max()),
-                   sum(cpu_s.values()) / ms.size * 1e6, stages, per_round)
+                   sum(cpu_s.values()) / ms.size * 1e6, stages, per_round, hop_figures(rounds))
+
+
+def hop_figures(rounds: list) -> tuple:
+    """(p50, p99, mean in the slowest 1 % end to end) of each hop's latency over the rounds, ms; () without."""
+    if any(r[4] is None for r in rounds):
+        return ()
+    ms = np.concatenate([r[4] for r in rounds]) / 1e6  # (samples, hops)
+    if not ms.size:
+        return ()
+    slowest = ms.sum(axis=1) > np.percentile(ms.sum(axis=1), 99)
+    return (*np.percentile(ms, [50, 99], axis=0), ms[slowest].mean(axis=0) if slowest.any() else ms.max(axis=0))
+
+
+def hop_latency(collectors: list, start_ns: int, end_ns: int) -> np.ndarray:
+    """(samples, hops) latency each hop added, ns, for the samples that reached the last collector in
+    [start_ns, end_ns) and every collector before it (one per hop's key, in order)."""
+    seq, last = collectors[-1].window(start_ns, end_ns)
+    streams = [c.window(0, end_ns) for c in collectors[:-1]] + [(seq, last)]
+    common = seq
+    for s, _ in streams[:-1]:
+        common = np.intersect1d(common, s)  # a round's seq is unique: the source starts it again
+    cumulative = [lat[np.intersect1d(common, s, assume_unique=True, return_indices=True)[2]] for s, lat in streams]
+    return np.diff(np.column_stack(cumulative), axis=1, prepend=0)
 
 
 def cpu_seconds(pid: int) -> float:
@@ -190,8 +216,8 @@ def pipeline_commands(algorithm: str):
 
     names = algorithm_names(algorithm)  # 'all': every algorithm a live fuse runs
 
-    def build(args, zenoh_flags: list[str]) -> tuple[str, list[tuple[str, list[str]]], object]:
-        """(key to subscribe, [(name, argv)], payload decoder) of the imubus pipeline."""
+    def build(args, zenoh_flags: list[str]) -> tuple[list[tuple[str, object]], list[tuple[str, list[str]]]]:
+        """([(key, payload decoder)] of each hop, the last the one measured; [(name, argv)]) of the pipeline."""
         py, common = sys.executable, ["--device", args.device, *zenoh_flags]
         cmds = [
             ("acquire", [py, "-m", "imubus_acquire", "--source", "sim", "--rate", str(args.rate),
@@ -200,18 +226,20 @@ def pipeline_commands(algorithm: str):
             ("fuse", [py, "-m", "imubus_fuse", "--algorithm", algorithm, *common]),
         ]
 
-        def decode(payload: bytes) -> np.ndarray:
-            return codec.decode(payload, messages.Kind.ATTITUDE)[1]
+        def decoder(kind: messages.Kind):
+            return lambda payload: codec.decode(payload, kind)[1]
 
         # The last algorithm's key: the one a sample reaches last when several run side by side.
-        return keys.attitude(args.device, names[-1]), cmds, decode
+        return [(keys.raw(args.device), decoder(messages.Kind.RAW)),
+                (keys.calibrated(args.device), decoder(messages.Kind.CALIBRATED)),
+                (keys.attitude(args.device, names[-1]), decoder(messages.Kind.ATTITUDE))], cmds
 
     build.algorithms = len(names)
     return build
 
 
-def bare_commands(args, zenoh_flags: list[str]) -> tuple[str, list[tuple[str, list[str]]], object]:
-    """(key to subscribe, [(name, argv)], payload decoder) of the bare Zenoh chain."""
+def bare_commands(args, zenoh_flags: list[str]) -> tuple[list[tuple[str, object]], list[tuple[str, list[str]]]]:
+    """([(key, payload decoder)] of each hop, the last the one measured; [(name, argv)]) of the bare chain."""
     hop = [sys.executable, str(HOP_SCRIPT)]
     # Keys the pipeline role may publish on, so the chain also runs through a secured router.
     key = [keys.raw(args.device), keys.calibrated(args.device), keys.attitude(args.device, "bare")]
@@ -221,7 +249,7 @@ def bare_commands(args, zenoh_flags: list[str]) -> tuple[str, list[tuple[str, li
         ("relay1", [*hop, "relay", "--sub", key[0], "--pub", key[1], *zenoh_flags]),
         ("relay2", [*hop, "relay", "--sub", key[1], "--pub", key[2], *zenoh_flags]),
     ]
-    return key[2], cmds, zenoh_hop.decode
+    return [(k, zenoh_hop.decode) for k in key], cmds
 
 
 def open_bus(secure_dir: Path | None):
@@ -249,15 +277,19 @@ def measure(name: str, build, args, secure_dir: Path | None = None) -> tuple | s
     failed."""
     zs, rendezvous, flags = open_bus(secure_dir)
     try:
-        key, cmds, decode = build(args, flags)
-        collector = Collector(decode)
-        sub = zs.declare_subscriber(key, collector)
+        streams, cmds = build(args, flags)
+        if not args.hops:
+            streams = streams[-1:]
+        collectors = [Collector(decode) for _, decode in streams]
+        subs = [zs.declare_subscriber(key, c) for (key, _), c in zip(streams, collectors)]
+        collector = collectors[-1]
         try:
-            log(f"{name}: starting {', '.join(n for n, _ in cmds)} (rendezvous {rendezvous}, key {key})")
+            log(f"{name}: starting {', '.join(n for n, _ in cmds)} (rendezvous {rendezvous}, key {streams[-1][0]})")
             with tempfile.TemporaryDirectory(prefix=f"imubus-bench-{name}-") as tmp:
                 window = run_chain(name, cmds, collector, Processes(Path(tmp)), args)
         finally:
-            sub.undeclare()
+            for sub in subs:
+                sub.undeclare()
     finally:
         zs.close()
     if isinstance(window, str):
@@ -267,7 +299,8 @@ def measure(name: str, build, args, secure_dir: Path | None = None) -> tuple | s
     start_ns, end_ns, cpu_s = window
     seq, lat_ns = collector.window(start_ns, end_ns)
     log(f"{name}: {len(seq)} samples measured")
-    return seq, lat_ns, cpu_s, (end_ns - start_ns) / 1e9
+    hops = hop_latency(collectors, start_ns, end_ns) if args.hops else None
+    return seq, lat_ns, cpu_s, (end_ns - start_ns) / 1e9, hops
 
 
 def measure_rounds(chains: list, args, secure_dir: Path | None = None, suffix: str = "") -> list[Result]:
@@ -329,7 +362,8 @@ def table(results: list[Result], args) -> str:
                          f"{r.cpu_us:>10.1f}")
     by_name = {r.name: r for r in results if not r.error}
     for a, b, what in (("pipeline", "bare", "pipeline / bare"), ("pipeline-tls", "bare-tls", "pipeline / bare, TLS"),
-                       ("pipeline-tls", "pipeline", "TLS / plain, pipeline"), ("bare-tls", "bare", "TLS / plain, bare")):
+                       ("pipeline-tls", "pipeline", "TLS / plain, pipeline"),
+                       ("bare-tls", "bare", "TLS / plain, bare")):
         if {a, b} <= by_name.keys():
             x, y = by_name[a], by_name[b]
             lines.append(f"{'ratio':<14}{'':>9}{'':>6}{x.p50_ms / y.p50_ms:>9.2f}x{x.p99_ms / y.p99_ms:>9.2f}x"
@@ -339,6 +373,13 @@ def table(results: list[Result], args) -> str:
     lines.append("cpu us: CPU of the chain's three processes per sample (user + system)")
     if args.rounds > 1:
         lines.append("per round: the lowest and highest ratio of the chains' figures in the same round")
+    if any(r.hops for r in results):
+        lines += ["", f"{'hops, ms':<14}{'p50 of each hop':<20}{'p99 of each hop':<20}{'slowest 1 %: each hop'}"]
+        for r in (r for r in results if r.hops):
+            columns = (" ".join(f"{v:.3f}" for v in figures) for figures in r.hops)
+            lines.append((f"{r.name:<14}" + "".join(f"{c:<20}" for c in columns)).rstrip())
+        lines.append("hops: the latency each hop adds, from the source's stamp to this script; slowest 1 %: the mean "
+                     "of the samples slowest end to end")
     lines.append("")
     lines.append(f"{'chain':<14}{'stage':<12}{'us/sample':>11}{'% of a core':>13}{'core-bound Hz':>15}")
     for r in results:
@@ -395,6 +436,9 @@ def make_parser() -> argparse.ArgumentParser:
                         "print the cost per extra algorithm against the first --algorithm")
     p.add_argument("--secure", action="store_true",
                    help="also run the chains over a secured router (TLS, credentials, access control)")
+    p.add_argument("--hops", action="store_true",
+                   help="also print what each hop adds to the latency (this script then subscribes to every hop's "
+                        "key, which costs each publisher a little)")
     return p
 
 

@@ -26,8 +26,8 @@ def test_hop_payload_round_trip_and_bad_size():
 
 def test_rounds_are_pooled_and_seq_counted_per_round():
     # Each round's source starts its seq again: a loss is a hole within a round, not the overlap of two.
-    first = (np.arange(100), np.full(100, 1_000_000), {"source": 0.01, "relay": 0.02}, 1.0)
-    second = (np.delete(np.arange(100), [50, 51]), np.full(98, 3_000_000), {"source": 0.03, "relay": 0.04}, 1.0)
+    first = (np.arange(100), np.full(100, 1_000_000), {"source": 0.01, "relay": 0.02}, 1.0, None)
+    second = (np.delete(np.arange(100), [50, 51]), np.full(98, 3_000_000), {"source": 0.03, "relay": 0.04}, 1.0, None)
     r = latency.Result.of("bare", [first, second])
     assert (r.samples, r.lost) == (198, 2)
     assert r.p50_ms == pytest.approx(1.0) and r.max_ms == pytest.approx(3.0)
@@ -35,6 +35,29 @@ def test_rounds_are_pooled_and_seq_counted_per_round():
     assert r.stages["relay"] == pytest.approx((0.06 / 198 * 1e6, 0.03))  # us a sample, share of a core
     assert r.per_round == [pytest.approx((1.0, 1.0, 0.03 / 100 * 1e6)), pytest.approx((3.0, 3.0, 0.07 / 98 * 1e6))]
     assert latency.Result.of("bare", [first, "no data within 30 s"]).error == "no data within 30 s"
+    assert r.hops == ()  # measured without --hops
+
+
+class Arrivals(latency.Collector):
+    """A collector that saw these (arrival ns, seq, latency ns) chunks."""
+
+    def __init__(self, *chunks):
+        super().__init__(None)
+        self._chunks = [(t, np.array(seq), np.array(lat)) for t, seq, lat in chunks]
+
+
+def test_each_hop_is_what_it_added_to_the_samples_that_reached_every_key():
+    # Sample 2 never reached the middle key and sample 4 reached the last one after the window: both left out.
+    first = Arrivals((100, [1, 2, 3, 4], [10, 10, 10, 10]))
+    middle = Arrivals((200, [1, 3], [30, 20]), (300, [4], [40]))
+    last = Arrivals((400, [1, 2], [60, 70]), (500, [3], [90]), (900, [4], [100]))
+    hops = latency.hop_latency([first, middle, last], 0, 600)
+    assert hops.tolist() == [[10, 20, 30], [10, 10, 70]]  # samples 1 and 3, ns each hop added
+    slow = np.tile([1.0, 1.0, 1.0], (100, 1)) * 1e6
+    slow[7] = [1e6, 5e6, 9e6]  # one sample late at two hops: the slowest 1 % is that one
+    p50, p99, slowest = latency.hop_figures([(None, None, None, None, slow[:50]), (None, None, None, None, slow[50:])])
+    assert p50.tolist() == [1.0, 1.0, 1.0] and slowest.tolist() == [1.0, 5.0, 9.0]
+    assert p99[2] > p99[0] == 1.0
 
 
 def test_the_table_shows_how_far_the_ratio_moved_from_round_to_round():
@@ -58,7 +81,7 @@ def test_rounds_take_turns_in_reverse_order_every_other_round(monkeypatch):
 
 def test_latency_bench_short_run_plain_and_secure():
     run = subprocess.run([sys.executable, str(ROOT / "bench" / "latency.py"), "--rate", "200", "--seconds", "1",
-                          "--rounds", "1", "--warmup", "0.5", "--device", "benchtest", "--secure"],
+                          "--rounds", "1", "--warmup", "0.5", "--device", "benchtest", "--secure", "--hops"],
                          capture_output=True, text=True, timeout=180)
     assert run.returncode == 0, run.stderr[-3000:]
     rows = {m.group(1): m.groups()[1:] for m in
@@ -71,6 +94,11 @@ def test_latency_bench_short_run_plain_and_secure():
         assert 0 < float(p50) <= float(p99) <= float(peak), name
         assert float(cpu) > 0, name
     assert re.search(r"^ratio\s+[\d.]+x\s+[\d.]+x", run.stdout, re.M)
+    hops = {m.group(1): [float(v) for v in m.groups()[1:]] for m in re.finditer(
+        r"^((?:pipeline|bare)(?:-tls)?)" + r"\s+([\d.]+)" * 9 + "$", run.stdout, re.M)}
+    assert set(hops) == set(rows), run.stdout  # three hops of each chain: p50, p99, slowest 1 %
+    for name, (a, b, c, *_) in hops.items():
+        assert 0 < a + b + c <= float(rows[name][3]) * 1.5, f"{name}: the hops' medians add up to about the p50"
     assert "unclean exit" not in run.stderr and "did not stop" not in run.stderr
 
 
