@@ -10,7 +10,9 @@ rendezvous this script's own session listens on. Latency of a sample = time.time
 its t_host_ns. The first --warmup seconds of data are discarded. CPU per sample is the chain's
 processes' user + system time over the measurement window (from /proc), per sample. With --rounds N the
 chains take turns N times, in reverse order every other round, and each one's figures are pooled over
-its rounds; the lowest and highest ratio of a round are printed beside the pooled one. With --hops this
+its rounds; the lowest and highest ratio of a round are printed beside the pooled one. --together runs the
+chains of a round at the same time instead: each slows the other a little, and a stall of the host lands
+on both, so their tails compare (apart, the p99 ratio moves most from round to round). With --hops this
 script also subscribes to the keys the first two hops publish on and prints what each hop adds: in the
 median, at p99 and on average in the slowest 1 % of samples (late at every hop at once: the host stalled).
 
@@ -20,6 +22,7 @@ pipeline role: the cost of the secured deployment, beside the plain one.
 """
 
 import argparse
+import contextlib
 import os
 import signal
 import socket
@@ -272,28 +275,32 @@ def open_bus(secure_dir: Path | None):
         "--zenoh-connect", f"tls/localhost:{port}"]
 
 
-def measure(name: str, build, args, secure_dir: Path | None = None) -> tuple | str:
-    """Run one chain against a fresh rendezvous session of this script; its window (see Result.of) or why it
-    failed."""
-    zs, rendezvous, flags = open_bus(secure_dir)
-    try:
-        streams, cmds = build(args, flags)
-        if not args.hops:
-            streams = streams[-1:]
-        collectors = [Collector(decode) for _, decode in streams]
-        subs = [zs.declare_subscriber(key, c) for (key, _), c in zip(streams, collectors)]
-        collector = collectors[-1]
-        try:
+def measure(group: list, args, secure_dir: Path | None = None) -> list:
+    """Run the chains of group, [(name, build)], at once (one, unless --together), each against a fresh
+    rendezvous session of this script; each one's window (see Result.of) or why it failed."""
+    with contextlib.ExitStack() as stack:
+        running = []
+        for name, build in group:
+            zs, rendezvous, flags = open_bus(secure_dir)
+            stack.callback(zs.close)
+            streams, cmds = build(args, flags)
+            if not args.hops:
+                streams = streams[-1:]
+            collectors = [Collector(decode) for _, decode in streams]
+            for (key, _), c in zip(streams, collectors):
+                stack.callback(zs.declare_subscriber(key, c).undeclare)
+            tmp = stack.enter_context(tempfile.TemporaryDirectory(prefix=f"imubus-bench-{name}-"))
             log(f"{name}: starting {', '.join(n for n, _ in cmds)} (rendezvous {rendezvous}, key {streams[-1][0]})")
-            with tempfile.TemporaryDirectory(prefix=f"imubus-bench-{name}-") as tmp:
-                window = run_chain(name, cmds, collector, Processes(Path(tmp)), args)
-        finally:
-            for sub in subs:
-                sub.undeclare()
-    finally:
-        zs.close()
-    if isinstance(window, str):
-        return window
+            running.append((name, cmds, collectors, Processes(Path(tmp))))
+        windows = run_chains(running, args)
+    return [window if isinstance(window, str) else measured(name, collectors, window, args)
+            for (name, _, collectors, _), window in zip(running, windows)]
+
+
+def measured(name: str, collectors: list, window: tuple, args) -> tuple:
+    """A chain's figures over its window: (seq, latency ns, CPU s per process, seconds, each hop's latency ns
+    or None)."""
+    collector = collectors[-1]
     if collector.errors:
         log(f"{name}: {collector.errors} payloads failed to decode")
     start_ns, end_ns, cpu_s = window
@@ -305,46 +312,56 @@ def measure(name: str, build, args, secure_dir: Path | None = None) -> tuple | s
 
 def measure_rounds(chains: list, args, secure_dir: Path | None = None, suffix: str = "") -> list[Result]:
     """Each chain --rounds times, the chains taking turns, in reverse order every other round (a machine whose
-    speed drifts over the run then slows them alike); their pooled results."""
-    rounds: dict[str, list] = {name + suffix: [] for name, _ in chains}
+    speed drifts over the run then slows them alike), or all at once with --together; their pooled results."""
+    chains = [(name + suffix, build) for name, build in chains]
+    rounds: dict[str, list] = {name: [] for name, _ in chains}
     for k in range(args.rounds):
         if args.rounds > 1:
             log(f"round {k + 1} of {args.rounds}")
-        for name, build in (chains if k % 2 == 0 else chains[::-1]):
-            rounds[name + suffix].append(measure(name + suffix, build, args, secure_dir))
+        order = chains if k % 2 == 0 else chains[::-1]
+        for group in ([order] if args.together else [[chain] for chain in order]):
+            for (name, _), window in zip(group, measure(group, args, secure_dir)):
+                rounds[name].append(window)
     return [Result.of(name, windows) for name, windows in rounds.items()]
 
 
-def run_chain(name: str, cmds, collector: Collector, procs: Processes, args) -> tuple[int, int, dict] | str:
-    """Start the chain, wait for data, let it run, stop it; the window (ns) and its CPU (s), or why it failed."""
+def run_chains(running: list, args) -> list:
+    """Start the chains, [(name, cmds, collectors, Processes)], wait for data from each, let them run, stop
+    them; each one's window (ns) and its CPU (s), or why it failed (every chain's, run together)."""
+    names = ", ".join(name for name, *_ in running)
     try:
-        for proc_name, argv in cmds:
-            procs.start(proc_name, argv)
+        for _, cmds, _, procs in running:
+            for proc_name, argv in cmds:
+                procs.start(proc_name, argv)
         deadline = time.monotonic() + args.startup_timeout
-        while not collector.first.wait(0.1):
-            if procs.dead() or time.monotonic() > deadline:
-                why = f"exited: {', '.join(procs.dead())}" if procs.dead() else \
-                    f"no data within {args.startup_timeout:g} s"
-                log(f"{name}: {why}\n{procs.tails()}")
-                return why
-        start_ns = collector.first_arrival_ns() + int(args.warmup * 1e9)
+        for name, _, collectors, procs in running:
+            while not collectors[-1].first.wait(0.1):
+                if procs.dead() or time.monotonic() > deadline:
+                    why = f"exited: {', '.join(procs.dead())}" if procs.dead() else \
+                        f"no data within {args.startup_timeout:g} s"
+                    log(f"{name}: {why}\n{procs.tails()}")
+                    return [why] * len(running)
+        start_ns = max(collectors[-1].first_arrival_ns() for _, _, collectors, _ in running) + int(args.warmup * 1e9)
         end_ns = start_ns + int(args.seconds * 1e9)
-        log(f"{name}: data flowing; discarding {args.warmup:g} s, then measuring {args.seconds:g} s")
+        log(f"{names}: data flowing; discarding {args.warmup:g} s, then measuring {args.seconds:g} s")
         cpu_start = None
         while time.time_ns() < end_ns:
-            if procs.dead():
-                why = f"exited while measuring: {', '.join(procs.dead())}"
-                log(f"{name}: {why}\n{procs.tails()}")
-                return why
+            for name, _, _, procs in running:
+                if procs.dead():
+                    why = f"exited while measuring: {', '.join(procs.dead())}"
+                    log(f"{name}: {why}\n{procs.tails()}")
+                    return [why] * len(running)
             if cpu_start is None and time.time_ns() >= start_ns:
-                cpu_start = procs.cpu_seconds()
+                cpu_start = [procs.cpu_seconds() for *_, procs in running]
             time.sleep(0.05)
-        cpu_end = procs.cpu_seconds()
-        return start_ns, end_ns, {n: cpu_end[n] - (cpu_start or {}).get(n, 0.0) for n in cpu_end}
+        cpu_end = [procs.cpu_seconds() for *_, procs in running]
+        return [(start_ns, end_ns, {n: after[n] - before.get(n, 0.0) for n in after})
+                for before, after in zip(cpu_start or [{}] * len(running), cpu_end)]
     finally:
-        unclean = {n: c for n, c in procs.stop().items() if c != 0}
-        if unclean:
-            log(f"{name}: unclean exit {unclean}\n{procs.tails()}")
+        for name, _, _, procs in running:
+            unclean = {n: c for n, c in procs.stop().items() if c != 0}
+            if unclean:
+                log(f"{name}: unclean exit {unclean}\n{procs.tails()}")
 
 
 def table(results: list[Result], args) -> str:
@@ -352,7 +369,8 @@ def table(results: list[Result], args) -> str:
     expected = round(args.rate * args.seconds * args.rounds)
     rounds = f" in each of {args.rounds} rounds" if args.rounds > 1 else ""
     lines = [f"rate {args.rate:g} Hz, batch {args.batch}, {args.seconds:g} s measured after {args.warmup:g} s "
-             f"warm-up{rounds} (about {expected} samples expected), 3 Zenoh hops each",
+             f"warm-up{rounds} (about {expected} samples expected), 3 Zenoh hops each"
+             + (", the chains run together" if getattr(args, "together", False) else ""),
              f"{'chain':<14}{'samples':>9}{'lost':>6}{'p50 ms':>10}{'p99 ms':>10}{'max ms':>10}{'cpu us':>10}"]
     for r in results:
         if r.error:
@@ -436,6 +454,9 @@ def make_parser() -> argparse.ArgumentParser:
                         "print the cost per extra algorithm against the first --algorithm")
     p.add_argument("--secure", action="store_true",
                    help="also run the chains over a secured router (TLS, credentials, access control)")
+    p.add_argument("--together", action="store_true",
+                   help="run the chains at the same time, not one after the other: each then slows the other, "
+                        "but the host's stalls hit both alike, so their tails compare")
     p.add_argument("--hops", action="store_true",
                    help="also print what each hop adds to the latency (this script then subscribes to every hop's "
                         "key, which costs each publisher a little)")

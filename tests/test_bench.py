@@ -73,10 +73,14 @@ def test_the_table_shows_how_far_the_ratio_moved_from_round_to_round():
 
 def test_rounds_take_turns_in_reverse_order_every_other_round(monkeypatch):
     # A drift over the run (a machine slowing down) then weighs on both chains alike.
-    order = []
-    monkeypatch.setattr(latency, "measure", lambda name, *_: order.append(name) or "skipped")
-    latency.measure_rounds([("pipeline", None), ("bare", None)], argparse.Namespace(rounds=3))
-    assert order == ["pipeline", "bare", "bare", "pipeline", "pipeline", "bare"]
+    runs = []
+    monkeypatch.setattr(latency, "measure", lambda group, *_: runs.append([n for n, _ in group]) or ["-"] * len(group))
+    latency.measure_rounds([("pipeline", None), ("bare", None)], argparse.Namespace(rounds=3, together=False))
+    assert runs == [["pipeline"], ["bare"], ["bare"], ["pipeline"], ["pipeline"], ["bare"]]
+    runs.clear()  # --together: both chains in one run each round, the same host minutes
+    results = latency.measure_rounds([("pipeline", None), ("bare", None)], argparse.Namespace(rounds=2, together=True))
+    assert runs == [["pipeline", "bare"], ["bare", "pipeline"]]
+    assert [r.name for r in results] == ["pipeline", "bare"]
 
 
 def test_latency_bench_short_run_plain_and_secure():
@@ -100,6 +104,21 @@ def test_latency_bench_short_run_plain_and_secure():
     for name, (a, b, c, *_) in hops.items():
         assert 0 < a + b + c <= float(rows[name][3]) * 1.5, f"{name}: the hops' medians add up to about the p50"
     assert "unclean exit" not in run.stderr and "did not stop" not in run.stderr
+
+
+def test_latency_bench_runs_the_chains_together():
+    run = subprocess.run([sys.executable, str(ROOT / "bench" / "latency.py"), "--rate", "200", "--seconds", "1",
+                          "--rounds", "1", "--warmup", "0.5", "--device", "benchtest", "--together",
+                          "--algorithm", "inertial,vqf"], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert "the chains run together" in run.stdout
+    rows = {m.group(1): (int(m.group(2)), int(m.group(3))) for m in
+            re.finditer(r"^(pipeline(?:-vqf)?|bare)\s+(\d+)\s+(\d+)\s", run.stdout, re.M)}
+    # Three chains on one device name at once, each on its own rendezvous: none sees another's samples.
+    assert set(rows) == {"pipeline", "pipeline-vqf", "bare"}, run.stdout
+    for name, (samples, lost) in rows.items():
+        assert 150 <= samples <= 250 and lost == 0, (name, samples, lost)
+    assert re.search(r"pipeline, pipeline-vqf, bare: data flowing", run.stderr), run.stderr[-2000:]
 
 
 def test_record_bench_short_run():
