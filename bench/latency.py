@@ -340,7 +340,7 @@ def run_chains(running: list, args) -> list:
                     why = f"exited: {', '.join(procs.dead())}" if procs.dead() else \
                         f"no data within {args.startup_timeout:g} s"
                     log(f"{name}: {why}\n{procs.tails()}")
-                    return [why] * len(running)
+                    return failed(running, name, why)
         start_ns = max(collectors[-1].first_arrival_ns() for _, _, collectors, _ in running) + int(args.warmup * 1e9)
         end_ns = start_ns + int(args.seconds * 1e9)
         log(f"{names}: data flowing; discarding {args.warmup:g} s, then measuring {args.seconds:g} s")
@@ -350,7 +350,7 @@ def run_chains(running: list, args) -> list:
                 if procs.dead():
                     why = f"exited while measuring: {', '.join(procs.dead())}"
                     log(f"{name}: {why}\n{procs.tails()}")
-                    return [why] * len(running)
+                    return failed(running, name, why)
             if cpu_start is None and time.time_ns() >= start_ns:
                 cpu_start = [procs.cpu_seconds() for *_, procs in running]
             time.sleep(0.05)
@@ -362,6 +362,11 @@ def run_chains(running: list, args) -> list:
             unclean = {n: c for n, c in procs.stop().items() if c != 0}
             if unclean:
                 log(f"{name}: unclean exit {unclean}\n{procs.tails()}")
+
+
+def failed(running: list, name: str, why: str) -> list[str]:
+    """Why each chain of running failed when chain `name` did for `why` (the others ran with it)."""
+    return [why if other == name else f"{name} failed: {why}" for other, *_ in running]
 
 
 def table(results: list[Result], args) -> str:

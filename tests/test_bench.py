@@ -83,6 +83,13 @@ def test_rounds_take_turns_in_reverse_order_every_other_round(monkeypatch):
     assert [r.name for r in results] == ["pipeline", "bare"]
 
 
+
+def test_a_chain_run_together_with_one_that_failed_says_which_failed():
+    running = [("pipeline", [], [], None), ("bare", [], [], None)]
+    assert latency.failed(running, "bare", "no data within 30 s") == ["bare failed: no data within 30 s",
+                                                                      "no data within 30 s"]
+
+
 def test_latency_bench_short_run_plain_and_secure():
     run = subprocess.run([sys.executable, str(ROOT / "bench" / "latency.py"), "--rate", "200", "--seconds", "1",
                           "--rounds", "1", "--warmup", "0.5", "--device", "benchtest", "--secure", "--hops"],
