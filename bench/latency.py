@@ -23,6 +23,7 @@ pipeline role: the cost of the secured deployment, beside the plain one.
 
 import argparse
 import contextlib
+import functools
 import os
 import signal
 import socket
@@ -140,11 +141,9 @@ def hop_figures(rounds: list) -> tuple:
 def hop_latency(collectors: list, start_ns: int, end_ns: int) -> np.ndarray:
     """(samples, hops) latency each hop added, ns, for the samples that reached the last collector in
     [start_ns, end_ns) and every collector before it (one per hop's key, in order)."""
-    seq, last = collectors[-1].window(start_ns, end_ns)
-    streams = [c.window(0, end_ns) for c in collectors[:-1]] + [(seq, last)]
-    common = seq
-    for s, _ in streams[:-1]:
-        common = np.intersect1d(common, s)  # a round's seq is unique: the source starts it again
+    streams = [c.window(0, end_ns) for c in collectors[:-1]] + [collectors[-1].window(start_ns, end_ns)]
+    # Within a round seq is unique (each round's source starts it again): it matches a sample across keys.
+    common = functools.reduce(np.intersect1d, (s for s, _ in streams))
     cumulative = [lat[np.intersect1d(common, s, assume_unique=True, return_indices=True)[2]] for s, lat in streams]
     return np.diff(np.column_stack(cumulative), axis=1, prepend=0)
 
@@ -293,11 +292,11 @@ def measure(group: list, args, secure_dir: Path | None = None) -> list:
             log(f"{name}: starting {', '.join(n for n, _ in cmds)} (rendezvous {rendezvous}, key {streams[-1][0]})")
             running.append((name, cmds, collectors, Processes(Path(tmp))))
         windows = run_chains(running, args)
-    return [window if isinstance(window, str) else measured(name, collectors, window, args)
+    return [window if isinstance(window, str) else round_figures(name, collectors, window, args)
             for (name, _, collectors, _), window in zip(running, windows)]
 
 
-def measured(name: str, collectors: list, window: tuple, args) -> tuple:
+def round_figures(name: str, collectors: list, window: tuple, args) -> tuple:
     """A chain's figures over its window: (seq, latency ns, CPU s per process, seconds, each hop's latency ns
     or None)."""
     collector = collectors[-1]
