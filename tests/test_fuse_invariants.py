@@ -215,11 +215,11 @@ class _Broken(LibraryFilter):
     name = "broken"
 
     def _initialise(self, acc):
-        self._up = tuple(np.array(acc) / np.linalg.norm(acc))
+        self._row[4:7] = np.array(acc) / np.linalg.norm(acc)
 
-    def _step(self, gyro, acc, dt):
-        self._up = (NAN, 0.0, 0.0) if gyro[0] > 1 else self._up
-        return 0
+    def _step(self, dt, use_gyro, use_acc):
+        broken = self._in["gyro"][0, 0] > 1
+        return np.array([NAN, 0.0, 0.0, 0.0] if broken else self._row[0:4]), np.zeros(3)
 
 
 def test_a_broken_step_restarts_from_the_last_good_state():

@@ -2,7 +2,6 @@
 raises or is slow holds up none of the others."""
 
 import json
-import math
 import subprocess
 import sys
 import threading
@@ -14,7 +13,7 @@ import pytest
 import zenoh
 
 from conftest import free_port, peer_config, stop_service, wait_until
-from imubus_contract import codec, keys, messages
+from imubus_contract import codec, frames, keys, messages
 from imubus_contract.messages import GAP, Kind
 from imubus_fuse import filters
 from imubus_fuse.filters.library import LibraryFilter
@@ -25,9 +24,10 @@ G = 9.81
 SLEEP_S = 0.01  # per sample of the slow test filter
 
 
-def _direction(acc):
-    n = math.hypot(*acc)
-    return (acc[0] / n, acc[1] / n, acc[2] / n)
+def _facing(acc) -> np.ndarray:
+    """The quaternion whose up is acc's direction."""
+    acc = np.asarray(acc, dtype=float)
+    return frames.quat_from_up(acc / np.linalg.norm(acc))
 
 
 class Failing(LibraryFilter):
@@ -38,7 +38,7 @@ class Failing(LibraryFilter):
     def _initialise(self, acc):
         pass
 
-    def _step(self, gyro, acc, dt):
+    def _step(self, dt, use_gyro, use_acc):
         raise RuntimeError("deliberate failure")
 
 
@@ -48,13 +48,12 @@ class Sleeping(LibraryFilter):
     name = "test_sleeping"
 
     def _initialise(self, acc):
-        self._up = _direction(acc)
+        self._row[0:4] = _facing(acc)
+        self._row[4:7] = frames.up_from_quat(self._row[0:4])
 
-    def _step(self, gyro, acc, dt):
+    def _step(self, dt, use_gyro, use_acc):
         time.sleep(SLEEP_S)
-        if acc is not None:
-            self._up = _direction(acc)
-        return 0
+        return (_facing(self._in["acc"][0]) if use_acc else self._row[0:4].copy()), np.zeros(3)
 
 
 def serve_with_test_filters(argv):

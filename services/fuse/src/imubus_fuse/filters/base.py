@@ -234,16 +234,6 @@ class Filter:
         return NOT_FUSED, t_last
 
 
-def unit_quat_and_up(q) -> tuple[tuple, tuple]:
-    """A library's quaternion (a numpy array, any precision) renormalised in double, and its up, R(q)ᵀ·[0, 0, 1]."""
-    w, x, y, z = q.tolist()  # one call: four indexings cost a live sample more
-    n = math.sqrt(w * w + x * x + y * y + z * z)
-    w, x, y, z = w / n, x / n, y / n, z / n
-    ux, uy, uz = 2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z
-    m = math.sqrt(ux * ux + uy * uy + uz * uz)  # as the batch paths compute it, to the last bit
-    return (w, x, y, z), (ux / m, uy / m, uz / m)
-
-
 def is_unit(v) -> bool:
     """Finite and of norm 1 within 1e-9: what the safety net lets through."""
     n = math.hypot(*v)

@@ -247,6 +247,19 @@ def give(o, c, up, q, bias, flags):
 
 
 @kernel
+def admit_payload(src, inp, t_last, before, initialised, max_dt, has_bias, counts):
+    """decide_one() on a payload of one CALIBRATED sample, read into inp[0] (t_last: the time before it, ns): (action,
+    dt, flags, its time). A sample with a start (RESTART, a calibration id other than before) is left to the caller:
+    (NOT_FUSED, 0, 0, t_last). A library filter's live path: one call before the library steps."""
+    c = as_records(src, CALIBRATED)[0]
+    if c.flags & RESTART or c.calibration_id != before:
+        return NOT_FUSED, 0.0, 0, t_last
+    take(inp[0], c.gyro, c.acc, (c.t_sensor_ns - t_last) * 1e-9, c.flags)
+    action, dt, flags = admit(inp[0], initialised, 0.0, max_dt, has_bias, counts)
+    return action, dt, flags, c.t_sensor_ns
+
+
+@kernel
 def give_payload(out, src, row, flags):
     """give() for a payload of one sample: ATTITUDE out from a filter's outputs row (q, up, bias) and flags, and
     the CALIBRATED payload src (a library filter's live path: one call for the record)."""

@@ -8,8 +8,8 @@ import numpy as np
 from imubus_contract import frames
 from imubus_contract.units import DEG, STANDARD_GRAVITY
 
-from .base import Params, param, register, unit_quat_and_up
-from .library import LibraryFilter
+from .base import Params, param, register
+from .library import NO_BIAS, LibraryFilter
 
 _ZERO = np.zeros(3)
 
@@ -60,12 +60,11 @@ class FusionAhrs(LibraryFilter):
     def _initialise(self, acc) -> None:
         a = np.array(acc, dtype=float)
         u = a / math.hypot(a[0], a[1], a[2])
-        self._up = tuple(u.tolist())
-        self._q = tuple(frames.quat_from_up(u).tolist())
+        self._row[0:4], self._row[4:7] = frames.quat_from_up(u), u
         if self._ahrs is not None:
             self._ahrs.restart()
             self._ahrs.skip_startup()  # the attitude is set from this reading: no start-up ramp needed
-            self._ahrs.set_quaternion(np.array(self._q))
+            self._ahrs.set_quaternion(self._row[0:4].copy())
             self._period = 0.0
 
     def _create(self, dt: float) -> None:
@@ -77,34 +76,27 @@ class FusionAhrs(LibraryFilter):
             acceleration_rejection=p.acceleration_rejection_deg, magnetic_rejection=0.0,
             rejection_timeout=p.rejection_timeout))
         self._ahrs.skip_startup()
-        self._ahrs.set_quaternion(np.array(self._q))
+        self._ahrs.set_quaternion(self._row[0:4].copy())
         if p.bias_estimation:
             self._offset = imufusion.Bias()
             self._offset.set_settings(imufusion.BiasSettings(
                 sample_rate=rate, stationary_threshold=p.bias_threshold_dps, stationary_period=p.bias_period))
 
-    def _step(self, gyro, acc, dt) -> int:
-        """One step; Fusion takes the gyro in deg/s and the accelerometer in g."""
+    def _step(self, dt, use_gyro, use_acc):
+        """One step; Fusion takes the gyro in deg/s and the accelerometer in g, and gives single precision."""
         if self._ahrs is None:
             self._create(dt)
         if dt != self._period:
             self._ahrs.set_sample_period(dt)
             self._period = dt
-        if gyro is None:
+        r = self._in[0]
+        if not use_gyro:
             g = _ZERO  # an untrusted gyro moves nothing, and does not teach the offset estimator
         else:
-            g = [gyro[0] / DEG, gyro[1] / DEG, gyro[2] / DEG]
+            g = r["gyro"] / DEG
             if self._offset is not None:
                 g = self._offset.update(g)
-        g0 = STANDARD_GRAVITY
-        a = _ZERO if acc is None else [acc[0] / g0, acc[1] / g0, acc[2] / g0]  # (a zero reading: Fusion skips it)
+        a = r["acc"] / STANDARD_GRAVITY if use_acc else _ZERO  # (a zero reading: Fusion skips it)
         self._ahrs.update_no_magnetometer(g, a)
-        q = self._ahrs.get_quaternion()
-        norm2 = float(q @ q)
-        if math.isfinite(norm2) and norm2 > 0.0:
-            self._q, self._up = unit_quat_and_up(q)
-        else:
-            self._up = (math.nan,) * 3  # caught by the safety net
-        if self._offset is not None:
-            self._bias = tuple((self._offset.get_offset() * DEG).tolist())
-        return 0
+        bias = NO_BIAS if self._offset is None else (self._offset.get_offset() * DEG).astype(np.float64)
+        return self._ahrs.get_quaternion().astype(np.float64), bias

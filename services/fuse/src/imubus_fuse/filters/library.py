@@ -1,45 +1,61 @@
 """Filters whose state lives in a library (vqf, imufusion), stepped from Python after the driver's guard."""
 
-import struct
+import math
 
 import numpy as np
 from imubus_contract import codec
-from imubus_contract.codec import HEADER_SIZE
 from imubus_contract.compiled import entry
-from imubus_contract.messages import ACC_SATURATED, GYRO_SATURATED, INPUT_REJECTED, RESTART
+from imubus_contract.messages import ACC_IGNORED, GYRO_SKIPPED, INPUT_REJECTED
 
 from . import driver
-from .base import IDENTITY, NOT_FUSED, REASONS, SAMPLE, UP, Batch, Filter, is_unit
+from .base import IDENTITY, NOT_FUSED, REASONS, SAMPLE, UP, Batch, Filter
+from .geometry import kernel, norm3
 
 _NUMERIC = REASONS.index("numeric")
-_NO_BIAS = (0.0, 0.0, 0.0)
-# A CALIBRATED record as Python values: seq, t_sensor_ns, t_host_ns, flags, acc (3), gyro (3), calibration_id.
-_CALIBRATED = struct.Struct("<QqqI3d3dI")
+NO_BIAS = np.zeros(3)  # the bias a library without an estimate gives
+
+
+@kernel
+def outputs(quat, bias, row):
+    """row (q, up, bias) from a library's quaternion (float64, renormalised here) and bias (float64, rad/s), if its
+    up is a unit vector (the safety net's test); whether it was. Otherwise row keeps the last good outputs."""
+    w, x, y, z = quat[0], quat[1], quat[2], quat[3]
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    ux, uy, uz = 2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z
+    m = math.sqrt(ux * ux + uy * uy + uz * uz)  # as a batch path computes it element by element, to the last bit
+    ux, uy, uz = ux / m, uy / m, uz / m
+    length = norm3(ux, uy, uz)
+    if not (math.isfinite(length) and abs(length - 1.0) < 1e-9):
+        return False
+    row[0], row[1], row[2], row[3] = w, x, y, z
+    row[4], row[5], row[6] = ux, uy, uz
+    row[7], row[8], row[9] = bias[0], bias[1], bias[2]
+    return True
 
 
 class LibraryFilter(Filter):
-    """A filter stepped through a library: the driver decides (driver.decide), the library steps.
+    """A filter stepped through a library: the driver decides (driver.admit), the library steps.
 
-    Subclasses implement _initialise(acc) (the attitude from one reading, m/s²; the library's other
-    state kept) and _step(gyro, acc, dt) -> flags (gyro rad/s or None when untrusted, acc m/s² or
-    None), keep the outputs in self._q, self._up and self._bias, and restart the library in reset().
-    The safety net restarts a filter whose up is no longer a unit vector from its last good up.
+    The sample being fused is self._in (one SAMPLE record), its outputs self._row (q, up, bias).
+    Subclasses implement _initialise(acc) (the attitude from one reading, m/s², into self._row[0:7];
+    the library's other state kept) and _step(dt, use_gyro, use_acc) -> (quaternion, bias) (the
+    library stepped on self._in's readings; its quaternion and bias estimate, rad/s, as float64
+    arrays: the compiled call that reads them is loaded for those), and restart the library in
+    reset(). The safety net restarts a filter whose up is no longer a unit vector from its last good up.
     """
 
     def reset(self) -> None:
         super().reset()
         self._initialised = False
-        self._q, self._up = IDENTITY, UP
-        self._bias = _NO_BIAS if self.has_bias else None
-        self._in = np.zeros(1, dtype=SAMPLE)  # update()'s one sample
-        self._row = np.zeros(10)  # the outputs (q, up, bias) a live sample's record is made from
+        self._in = np.zeros(1, dtype=SAMPLE)
         self._in_flat = self._in.view(np.float64)
-        # Load the compiled guard now, not when the first sample arrives: an all-untrusted sample
-        # that nothing initialised waits, and no batch at all, change and count nothing.
+        self._row = np.array(IDENTITY + UP + (0.0, 0.0, 0.0))
+        # The compiled entries (imubus_contract.compiled) of the guard, of outputs() and, for a live message, of
+        # reading it and making its record. Loaded now, not when the first sample arrives.
         self._decide_one = entry(driver.decide_one, self._in, False, self.params.max_dt, self.has_bias, self._counts)
-        self._give = None  # driver.give_payload's compiled entry for a live message (fuse_message)
-        empty = np.zeros(0, dtype=np.int64)
-        driver.decide(self._in[:0], False, self.params.max_dt, self.has_bias, self._counts, empty, np.zeros(0), empty)
+        self._outputs = entry(outputs, np.zeros(4), NO_BIAS, self._row)
+        self._admit = self._give = None  # of driver.admit_payload and give_payload: loaded by the first message
 
     @property
     def initialised(self) -> bool:
@@ -47,43 +63,43 @@ class LibraryFilter(Filter):
 
     @property
     def up(self):
-        return self._up
+        return tuple(self._row[4:7].tolist())
 
     @property
     def quaternion(self):
-        return self._q
+        return tuple(self._row[0:4].tolist())
 
     @property
     def bias(self):
-        return self._bias
+        return tuple(self._row[7:10].tolist()) if self.has_bias else None
 
     def update(self, gyro, acc, dt: float, acc_trusted: bool = True, gyro_trusted: bool = True) -> int:
-        # run_samples on one sample without building arrays: the cost of one live sample.
         self._in_flat[:] = (gyro[0], gyro[1], gyro[2], acc[0], acc[1], acc[2], dt, acc_trusted, gyro_trusted)
         action, dt_eff, flags = self._decide_one(self._in, self._initialised, self.params.max_dt, self.has_bias,
                                                  self._counts)
         if action != driver.REJECT:
             self._initialised = action >= driver.INIT
-        return self._one(action, gyro if gyro_trusted else None, acc if acc_trusted else None, dt_eff, flags)
+        return self._one(action, dt_eff, flags)
 
     def fuse_message(self, src, out, t_last: int, before: int) -> tuple[int, int]:
-        # A payload of one sample, as live at a sample per message: update() on its values, read without
-        # numpy, and its record made in one compiled call. Anything else takes the general path.
-        if isinstance(src, np.ndarray) or codec.count(src) != 1:
+        # A payload of one sample, as live at a sample per message: read and guarded in one compiled call, stepped,
+        # its record made in one more. Anything else (other types than entry() is loaded for) takes the general path.
+        if type(src) is not bytes or type(out) is not bytearray or codec.count(src) != 1:
             return NOT_FUSED, t_last
-        _, t, _, flags, ax, ay, az, gx, gy, gz, calibration = _CALIBRATED.unpack_from(src, HEADER_SIZE)
-        if flags & RESTART or calibration != before:
+        max_dt, has_bias = self.params.max_dt, self.has_bias
+        if self._admit is None:
+            self._admit = entry(driver.admit_payload, src, self._in, t_last, before, False, max_dt, has_bias,
+                                self._counts)
+            self._give = entry(driver.give_payload, out, src, self._row, 0)
+        action, dt, flags, t = self._admit(src, self._in, t_last, before, self._initialised, max_dt, has_bias,
+                                           self._counts)
+        if action == NOT_FUSED:
             return NOT_FUSED, t_last
-        out_flags = self.update((gx, gy, gz), (ax, ay, az), (t - t_last) * 1e-9, not flags & ACC_SATURATED,
-                                not flags & GYRO_SATURATED)
-        self._row[:] = self._q + self._up + (self._bias or _NO_BIAS)
-        if type(src) is bytes and type(out) is bytearray:  # a live message: the types entry() is for
-            if self._give is None:
-                self._give = entry(driver.give_payload, out, src, self._row, out_flags)
-            self._give(out, src, self._row, out_flags)
-        else:
-            driver.give_payload(out, src, self._row, out_flags)
-        return (-1, t_last) if out_flags & INPUT_REJECTED else (0, t)
+        if action != driver.REJECT:
+            self._initialised = action >= driver.INIT
+        flags = self._one(action, dt, flags)
+        self._give(out, src, self._row, flags)
+        return (-1, t_last) if flags & INPUT_REJECTED else (0, t)
 
     def run_samples(self, inp) -> Batch:
         n = len(inp)
@@ -97,27 +113,25 @@ class LibraryFilter(Filter):
 
     def _steps(self, inp, action, dt, flags, rows, lo: int, hi: int) -> None:
         """Samples lo..hi-1 of a batch, one by one as update() takes them; their outputs into rows."""
-        gyro, acc = inp["gyro"][lo:hi].tolist(), inp["acc"][lo:hi].tolist()
-        g_ok, a_ok = inp["gyro_ok"][lo:hi].tolist(), inp["acc_ok"][lo:hi].tolist()
-        dts, fl, out = dt[lo:hi].tolist(), flags[lo:hi].tolist(), []
-        for k, a in enumerate(action[lo:hi].tolist()):
-            fl[k] = self._one(a, gyro[k] if g_ok[k] else None, acc[k] if a_ok[k] else None, dts[k], fl[k])
-            out.append(self._q + self._up + (self._bias or _NO_BIAS))
-        flags[lo:hi], rows[lo:hi] = fl, out
+        for i, a, d, f in zip(range(lo, hi), action[lo:hi].tolist(), dt[lo:hi].tolist(), flags[lo:hi].tolist()):
+            self._in[0] = inp[i]
+            flags[i] = self._one(a, d, f)
+            rows[i] = self._row
 
-    def _one(self, action: int, gyro, acc, dt: float, flags: int) -> int:
-        """One sample as the guard decided (initialise, step, or neither) through the safety net; its flags."""
+    def _one(self, action: int, dt: float, flags: int) -> int:
+        """The sample in self._in as the guard decided (initialise, step, or neither), through the safety net; its
+        flags."""
         if action == driver.INIT:
-            self._initialise(acc)
+            self._initialise(self._in["acc"][0])
         elif action == driver.STEP:
-            before = self._up
-            flags |= self._step(gyro, acc, dt)
-            if not is_unit(self._up):
+            quat, bias = self._step(dt, not flags & GYRO_SKIPPED, not flags & ACC_IGNORED)
+            if not self._outputs(quat, bias, self._row):
                 # Never publish a broken state: a fresh library from the last good up, as if read.
                 self._counts[_NUMERIC] += 1
-                counts, initialised = self._counts, self._initialised
+                counts, initialised, before = self._counts, self._initialised, self._row[4:7].copy()
                 self.reset()
                 self._counts, self._initialised = counts, initialised
                 self._initialise(before)
                 flags |= INPUT_REJECTED
         return flags
+

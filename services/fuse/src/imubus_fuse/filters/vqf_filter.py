@@ -6,10 +6,12 @@ from dataclasses import dataclass
 import numpy as np
 import vqf
 from imubus_contract import frames
+from imubus_contract.compiled import entry
 
 from . import driver
-from .base import Params, param, register, unit_quat_and_up
-from .library import LibraryFilter
+from .base import Params, param, register
+from .geometry import kernel, norm3
+from .library import LibraryFilter, outputs
 
 TINY_ACC = 1e-6  # m/s²; a smaller reading keeps its direction at this length (VQF squares components)
 # updateBatch and the checks around it cost about as much as this many samples stepped one by one: a
@@ -49,22 +51,22 @@ class Vqf(LibraryFilter):
         self._vqf = None
         self._ts = 0.0
         self._pending = None  # the initialising reading, fed once the sample time is known
-        self._gyr, self._acc = np.empty(3), np.empty(3)  # what the library takes: filled, not made, each sample
+        self._gyr, self._acc = np.zeros(3), np.zeros(3)  # what the library takes: filled, not made, each sample
+        self._prepare = entry(_prepare, self._in, 1.0, self._gyr, self._acc)
 
     def _initialise(self, acc) -> None:
         a = _acc(acc)
         if self._vqf is None:
             self._pending = a
             u = a / np.linalg.norm(a)
-            self._up = tuple(u.tolist())
-            self._q = tuple(frames.quat_from_up(u).tolist())
+            self._row[0:4], self._row[4:7] = frames.quat_from_up(u), u
         else:
             # A restart (time jump): the attitude starts again, the bias is still the sensor's.
             bias = self._vqf.getBiasEstimate()[0]
             self._vqf.resetState()
             self._vqf.setBiasEstimate(bias, -1.0)
             self._vqf.updateAcc(a)
-            self._publish()
+            outputs(self._vqf.getQuat6D(), self._vqf.getBiasEstimate()[0], self._row)
 
     def _create(self, dt: float) -> None:
         p = self.params
@@ -74,29 +76,18 @@ class Vqf(LibraryFilter):
         self._vqf.updateAcc(self._pending)
         self._pending = None
 
-    def _publish(self) -> None:
-        self._q, self._up = unit_quat_and_up(self._vqf.getQuat6D())
-        self._bias = tuple(self._vqf.getBiasEstimate()[0].tolist())
-
-    def _step(self, gyro, acc, dt) -> int:
+    def _step(self, dt, use_gyro, use_acc):
         if self._vqf is None:
             self._create(dt)
         g, a = self._gyr, self._acc
-        if gyro is not None:
-            k = dt / self._ts
-            g[0], g[1], g[2] = gyro[0] * k, gyro[1] * k, gyro[2] * k
-        if acc is not None:
-            norm = math.hypot(acc[0], acc[1], acc[2])
-            k = TINY_ACC / norm if norm < TINY_ACC else 1.0
-            a[0], a[1], a[2] = acc[0] * k, acc[1] * k, acc[2] * k
-        if gyro is not None and acc is not None:
+        self._prepare(self._in, dt / self._ts, g, a)
+        if use_gyro and use_acc:
             self._vqf.update(g, a)  # updateGyr then updateAcc, in one call: the usual sample
-        elif gyro is not None:
+        elif use_gyro:
             self._vqf.updateGyr(g)
-        elif acc is not None:
+        elif use_acc:
             self._vqf.updateAcc(a)
-        self._publish()
-        return 0
+        return self._vqf.getQuat6D(), self._vqf.getBiasEstimate()[0]
 
     def _steps(self, inp, action, dt, flags, rows, lo, hi) -> None:
         """updateBatch over every run of at least BATCH_MIN fully trusted steps, one sample at a time elsewhere."""
@@ -136,8 +127,20 @@ class Vqf(LibraryFilter):
         if not np.all(np.abs(np.sqrt(np.sum(up * up, axis=1)) - 1.0) < 1e-9):
             return False
         rows[:, 0:4], rows[:, 4:7], rows[:, 7:10] = q, up, out["bias"]
-        self._publish()
+        self._row[:] = rows[-1]
         return True
+
+
+@kernel
+def _prepare(inp, scale, gyr, acc):
+    """What VQF takes from sample inp[0]: the rate times scale (dt / Ts), the reading lengthened to TINY_ACC if
+    shorter."""
+    r = inp[0]
+    norm = norm3(r.acc[0], r.acc[1], r.acc[2])
+    k = TINY_ACC / norm if norm < TINY_ACC else 1.0
+    for i in range(3):
+        gyr[i] = r.gyro[i] * scale
+        acc[i] = r.acc[i] * k
 
 
 def _acc(acc) -> np.ndarray:
