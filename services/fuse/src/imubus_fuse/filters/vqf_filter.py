@@ -11,7 +11,7 @@ from imubus_contract.compiled import entry
 from . import driver
 from .base import Params, param, register
 from .geometry import kernel, norm3
-from .library import LibraryFilter, outputs
+from .library import LibraryFilter
 
 TINY_ACC = 1e-6  # m/s²; a smaller reading keeps its direction at this length (VQF squares components)
 # updateBatch and the checks around it cost about as much as this many samples stepped one by one: a
@@ -66,7 +66,7 @@ class Vqf(LibraryFilter):
             self._vqf.resetState()
             self._vqf.setBiasEstimate(bias, -1.0)
             self._vqf.updateAcc(a)
-            outputs(self._vqf.getQuat6D(), self._vqf.getBiasEstimate()[0], self._row)
+            self._outputs(self._vqf.getQuat6D(), self._vqf.getBiasEstimate()[0], self._row)
 
     def _create(self, dt: float) -> None:
         p = self.params
