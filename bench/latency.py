@@ -400,8 +400,9 @@ def table(results: list[Result], args) -> str:
         for r in (r for r in results if r.hops):
             columns = (" ".join(f"{v:.3f}" for v in figures) for figures in r.hops)
             lines.append((f"{r.name:<14}" + "".join(f"{c:<20}" for c in columns)).rstrip())
-        lines.append("hops: the latency each hop adds, from the source's stamp to this script; slowest 1 %: the mean "
-                     "of the samples slowest end to end")
+        lines.append("hops: the latency each hop adds, from the source's stamp to this script (as it receives each "
+                     "key: a sample it gets before the one it came from makes a hop below 0); slowest 1 %: the mean of "
+                     "the samples slowest end to end")
     lines.append("")
     lines.append(f"{'chain':<14}{'stage':<12}{'us/sample':>11}{'% of a core':>13}{'core-bound Hz':>15}")
     for r in results:

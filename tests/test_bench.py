@@ -106,8 +106,9 @@ def test_latency_bench_short_run_plain_and_secure():
         assert float(cpu) > 0, name
     assert re.search(r"^ratio\s+[\d.]+x\s+[\d.]+x", run.stdout, re.M)
     hops = {m.group(1): [float(v) for v in m.groups()[1:]] for m in re.finditer(
-        r"^((?:pipeline|bare)(?:-tls)?)" + r"\s+([\d.]+)" * 9 + "$", run.stdout, re.M)}
-    assert set(hops) == set(rows), run.stdout  # three hops of each chain: p50, p99, slowest 1 %
+        r"^((?:pipeline|bare)(?:-tls)?)" + r"\s+(-?[\d.]+)" * 9 + "$", run.stdout, re.M)}
+    # Three hops of each chain: p50, p99, slowest 1 % (a hop's key can reach this script first: below 0).
+    assert set(hops) == set(rows), run.stdout
     for name, (a, b, c, *_) in hops.items():
         assert 0 < a + b + c <= float(rows[name][3]) * 1.5, f"{name}: the hops' medians add up to about the p50"
     assert "unclean exit" not in run.stderr and "did not stop" not in run.stderr
