@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from imubus_contract import frames
-from imubus_contract.messages import ACC_IGNORED, ACC_SATURATED, GAP, INPUT_REJECTED
+from imubus_contract.messages import ACC_IGNORED, ACC_SATURATED, GAP, HAS_BIAS, INPUT_REJECTED
 from imubus_fuse import attitude, filters
 from imubus_fuse.filters.base import REASONS
 from imubus_fuse.filters.library import LibraryFilter
@@ -210,24 +210,31 @@ def test_reset_and_determinism(name):
 
 
 class _Broken(LibraryFilter):
-    """A filter whose step goes wrong on demand, to exercise the driver's safety net."""
+    """A filter whose step goes wrong on demand (a gyro x above 1 rad/s: its quaternion; above 2: its bias), to
+    exercise the driver's safety net."""
 
     name = "broken"
+    has_bias = True
 
     def _initialise(self, acc):
-        self._row[4:7] = np.array(acc) / np.linalg.norm(acc)
+        self._row[0:4] = frames.quat_from_up(np.array(acc) / np.linalg.norm(acc))
+        self._row[4:7] = frames.up_from_quat(self._row[0:4])
 
     def _step(self, dt, use_gyro, use_acc):
-        broken = self._in["gyro"][0, 0] > 1
-        return np.array([NAN, 0.0, 0.0, 0.0] if broken else self._row[0:4]), np.zeros(3)
+        rate = self._in["gyro"][0, 0]
+        quat = np.array([NAN, 0.0, 0.0, 0.0]) if 1 < rate <= 2 else self._row[0:4].copy()
+        return quat, np.array([NAN if rate > 2 else 0.01, 0.0, 0.0])
 
 
-def test_a_broken_step_restarts_from_the_last_good_state():
+@pytest.mark.parametrize("rate", [1.5, 2.5], ids=["quaternion", "bias"])
+def test_a_broken_step_restarts_from_the_last_good_state(rate):
     f = _Broken()
     f.update(STILL, (0, 3.0, 4.0), 0.0)
-    assert f.update((2.0, 0, 0), LEVEL, 0.01) & INPUT_REJECTED
+    assert f.update(STILL, LEVEL, 0.01) == HAS_BIAS and f.bias == (0.01, 0.0, 0.0)
+    assert f.update((rate, 0, 0), LEVEL, 0.01) & INPUT_REJECTED
     assert f.rejected["numeric"] == 1 and f.initialised
     np.testing.assert_allclose(f.up, [0, 0.6, 0.8], atol=1e-12)
+    assert f.bias == (0.0, 0.0, 0.0)  # a fresh library's: never a non-finite one published
 
 
 def test_register_refuses_bad_or_duplicate_names():

@@ -18,7 +18,8 @@ NO_BIAS = np.zeros(3)  # the bias a library without an estimate gives
 @kernel
 def outputs(quat, bias, row):
     """row (q, up, bias) from a library's quaternion (float64, renormalised here) and bias (float64, rad/s), if its
-    up is a unit vector (the safety net's test); whether it was. Otherwise row keeps the last good outputs."""
+    up is a unit vector and its bias finite (the safety net's test); whether they were. Otherwise row keeps the last
+    good outputs."""
     w, x, y, z = quat[0], quat[1], quat[2], quat[3]
     n = math.sqrt(w * w + x * x + y * y + z * z)
     w, x, y, z = w / n, x / n, y / n, z / n
@@ -27,6 +28,8 @@ def outputs(quat, bias, row):
     ux, uy, uz = ux / m, uy / m, uz / m
     length = norm3(ux, uy, uz)
     if not (math.isfinite(length) and abs(length - 1.0) < 1e-9):
+        return False
+    if not (math.isfinite(bias[0]) and math.isfinite(bias[1]) and math.isfinite(bias[2])):
         return False
     row[0], row[1], row[2], row[3] = w, x, y, z
     row[4], row[5], row[6] = ux, uy, uz
@@ -42,7 +45,8 @@ class LibraryFilter(Filter):
     the library's other state kept) and _step(dt, use_gyro, use_acc) -> (quaternion, bias) (the
     library stepped on self._in's readings; its quaternion and bias estimate, rad/s, as float64
     arrays: the compiled call that reads them is loaded for those), and restart the library in
-    reset(). The safety net restarts a filter whose up is no longer a unit vector from its last good up.
+    reset(). The safety net restarts a filter whose up is no longer a unit vector, or whose bias is not finite,
+    from its last good up.
     """
 
     def reset(self) -> None:
