@@ -234,12 +234,6 @@ class Filter:
         return NOT_FUSED, t_last
 
 
-def is_unit(v) -> bool:
-    """Finite and of norm 1 within 1e-9: what the safety net lets through."""
-    n = math.hypot(*v)
-    return math.isfinite(n) and abs(n - 1.0) < 1e-9
-
-
 # -- registry ----------------------------------------------------------------------------------------
 REGISTRY: dict[str, type[Filter]] = {}
 

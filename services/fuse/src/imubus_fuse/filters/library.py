@@ -45,8 +45,8 @@ class LibraryFilter(Filter):
     the library's other state kept) and _step(dt, use_gyro, use_acc) -> (quaternion, bias) (the
     library stepped on self._in's readings; its quaternion and bias estimate, rad/s, as float64
     arrays: the compiled call that reads them is loaded for those), and restart the library in
-    reset(). The safety net restarts a filter whose up is no longer a unit vector, or whose bias is not finite,
-    from its last good up.
+    reset(). The safety net restarts a filter whose up is no longer a unit vector, or whose bias
+    is not finite, from its last good up.
     """
 
     def reset(self) -> None:
@@ -56,10 +56,12 @@ class LibraryFilter(Filter):
         self._in_flat = self._in.view(np.float64)
         self._row = np.array(IDENTITY + UP + (0.0, 0.0, 0.0))
         # The compiled entries (imubus_contract.compiled) of the guard, of outputs() and, for a live message, of
-        # reading it and making its record. Loaded now, not when the first sample arrives.
+        # reading it and making its record; and the batches' guard. Loaded now, not when the first sample arrives.
         self._decide_one = entry(driver.decide_one, self._in, False, self.params.max_dt, self.has_bias, self._counts)
         self._outputs = entry(outputs, np.zeros(4), NO_BIAS, self._row)
         self._admit = self._give = None  # of driver.admit_payload and give_payload: loaded by the first message
+        empty = np.zeros(0, dtype=np.int64)  # (no samples: nothing changes, nothing is counted)
+        driver.decide(self._in[:0], False, self.params.max_dt, self.has_bias, self._counts, empty, np.zeros(0), empty)
 
     @property
     def initialised(self) -> bool:
@@ -87,7 +89,7 @@ class LibraryFilter(Filter):
 
     def fuse_message(self, src, out, t_last: int, before: int) -> tuple[int, int]:
         # A payload of one sample, as live at a sample per message: read and guarded in one compiled call, stepped,
-        # its record made in one more. Anything else (other types than entry() is loaded for) takes the general path.
+        # its outputs and record made in two more. Anything else (types entry() is not loaded for) goes the general way.
         if type(src) is not bytes or type(out) is not bytearray or codec.count(src) != 1:
             return NOT_FUSED, t_last
         max_dt, has_bias = self.params.max_dt, self.has_bias
@@ -138,4 +140,3 @@ class LibraryFilter(Filter):
                 self._initialise(before)
                 flags |= INPUT_REJECTED
         return flags
-
