@@ -374,7 +374,7 @@ def table(results: list[Result], args) -> str:
     rounds = f" in each of {args.rounds} rounds" if args.rounds > 1 else ""
     lines = [f"rate {args.rate:g} Hz, batch {args.batch}, {args.seconds:g} s measured after {args.warmup:g} s "
              f"warm-up{rounds} (about {expected} samples expected), 3 Zenoh hops each"
-             + (", the chains run together" if getattr(args, "together", False) else ""),
+             + (", the chains run together" if args.together else ""),
              f"{'chain':<14}{'samples':>9}{'lost':>6}{'p50 ms':>10}{'p99 ms':>10}{'max ms':>10}{'cpu us':>10}"]
     for r in results:
         if r.error:

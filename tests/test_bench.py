@@ -64,7 +64,7 @@ def test_the_table_shows_how_far_the_ratio_moved_from_round_to_round():
     pipeline = latency.Result("pipeline", 300, 0, 1.2, 2.0, 3.0, 500.0,
                               per_round=[(1.0, 2.0, 400.0), (1.5, 2.0, 600.0)])  # p50 ms, p99 ms, cpu us
     bare = latency.Result("bare", 300, 0, 1.0, 1.0, 2.0, 400.0, per_round=[(1.0, 1.0, 400.0), (1.0, 1.6, 400.0)])
-    args = argparse.Namespace(rate=200.0, seconds=1.0, rounds=2, warmup=0.0, batch=1)
+    args = argparse.Namespace(rate=200.0, seconds=1.0, rounds=2, warmup=0.0, batch=1, together=False)
     ratio, spread = [line.split() for line in latency.table([pipeline, bare], args).splitlines()
                      if line.startswith(("ratio", "  per round"))]
     assert ratio == ["ratio", "1.20x", "2.00x", "1.25x", "(pipeline", "/", "bare)"]
