@@ -230,3 +230,22 @@ def test_a_payloads_first_fields_are_read_without_numpy():
     assert bytes(made) == payload
     with pytest.raises(codec.CodecError, match="CALIBRATED"):
         codec.check(payload, Kind.CALIBRATED)
+
+
+@pytest.mark.parametrize("kind", list(Kind))
+def test_a_payload_of_one_record_is_made_and_told_by_its_header_alone(kind):
+    made = codec.new_payload(kind, 1)
+    assert bytes(made) == codec.encode(kind, empty(kind, 1)) and codec.check(bytes(made), kind) == 1
+    codec.records(made)["seq"] = 5  # each one its own: filling one leaves the next zeroed
+    assert codec.records(codec.new_payload(kind, 1))["seq"][0] == 0
+    valid = bytes(made)
+    for at in range(codec.HEADER_SIZE):  # any other header byte is refused, as for any other payload
+        for value in (valid[at] ^ 0x01, valid[at] ^ 0x80):
+            with pytest.raises(codec.CodecError):
+                codec.check(valid[:at] + bytes([value]) + valid[at + 1:], kind)
+    for wrong in (valid[:-1], valid + b"\0"):
+        with pytest.raises(codec.CodecError, match="does not hold"):
+            codec.check(wrong, kind)
+    other = Kind.RAW if kind != Kind.RAW else Kind.ATTITUDE
+    with pytest.raises(codec.CodecError, match=f"where {other.name} was expected"):
+        codec.check(valid, other)

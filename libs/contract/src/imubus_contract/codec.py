@@ -29,6 +29,9 @@ class CodecError(ValueError):
 # costs more than packing the record.
 _LAYOUT = {int(k): (k, DTYPES[k], min(MAX_RECORDS, (MAX_PAYLOAD_BYTES - HEADER_SIZE) // DTYPES[k].itemsize))
            for k in Kind}
+# A payload of one zeroed record of each kind: the usual live message, made as a copy of it and told by its header.
+_ONE = {int(k): _HEAD.pack(MAGIC, VERSION, k, DTYPES[k].itemsize, 1) + bytes(DTYPES[k].itemsize) for k in Kind}
+_ONE_HEADER = {k: (one[:HEADER_SIZE], len(one)) for k, one in _ONE.items()}
 
 
 def max_records(kind: Kind) -> int:
@@ -69,6 +72,8 @@ def stamped(kind: Kind, records: bytes | memoryview, t_host_ns: int) -> bytearra
 def new_payload(kind: Kind, n: int) -> bytearray:
     """A payload of n zeroed records of a kind, filled in place (its records() are writable) and sent as it is:
     a stage at a sample per message pays for every copy and every call."""
+    if n == 1 and kind in _ONE:
+        return bytearray(_ONE[kind])
     kind, dtype, most = _LAYOUT[kind] if kind in _LAYOUT else _LAYOUT[Kind(kind)]
     if n > most:
         raise ValueError(f"{n} {kind.name} records do not fit one payload (at most {most})")
@@ -123,6 +128,9 @@ def decode(payload: bytes | bytearray | memoryview, expected: Kind | None = None
 def check(payload: bytes | bytearray, expected: Kind) -> int:
     """The record count of a payload of the expected kind; CodecError for anything malformed. No array is made:
     a stage whose compiled code reads the payload itself pays for each array made per message."""
+    one = _ONE_HEADER.get(expected)
+    if one is not None and len(payload) == one[1] and payload[:HEADER_SIZE] == one[0]:
+        return 1  # the usual live message: its whole header is that of a valid payload of one record
     return _check(payload, expected)[2]
 
 
