@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from imubus_contract import frames
-from imubus_contract.messages import ACC_IGNORED, ACC_SATURATED, GAP, HAS_BIAS, INPUT_REJECTED
+from imubus_contract import codec, frames, messages
+from imubus_contract.messages import ACC_IGNORED, ACC_SATURATED, GAP, HAS_BIAS, INPUT_REJECTED, Kind
 from imubus_fuse import attitude, filters
 from imubus_fuse.filters.base import REASONS
 from imubus_fuse.filters.library import LibraryFilter
@@ -235,6 +235,21 @@ def test_a_broken_step_restarts_from_the_last_good_state(rate):
     assert f.rejected["numeric"] == 1 and f.initialised
     np.testing.assert_allclose(f.up, [0, 0.6, 0.8], atol=1e-12)
     assert f.bias == (0.0, 0.0, 0.0)  # a fresh library's: never a non-finite one published
+
+
+@pytest.mark.parametrize("rate", [1.5, 2.5], ids=["quaternion", "bias"])
+def test_a_broken_step_of_a_live_message_restarts_it_the_same(rate):
+    runner = attitude.Runner(_Broken())
+    batch = messages.empty(Kind.CALIBRATED, 3)
+    batch["seq"], batch["t_sensor_ns"] = [0, 1, 2], [0, 10_000_000, 20_000_000]
+    batch["acc"], batch["gyro"][2] = [(0, 3.0, 4.0), LEVEL, LEVEL], (rate, 0, 0)
+    out = [codec.records(runner.fuse(codec.encode(Kind.CALIBRATED, batch[i:i + 1]),
+                                     codec.new_payload(Kind.ATTITUDE, 1)))[0] for i in range(3)]  # one a message
+    assert out[1]["flags"] & HAS_BIAS and not out[1]["flags"] & INPUT_REJECTED and out[1]["bias"][0] == 0.01
+    assert out[2]["flags"] & INPUT_REJECTED and runner.filter.rejected["numeric"] == 1
+    np.testing.assert_allclose(out[2]["rest"], [0, 0.6, 0.8], atol=1e-12)  # the last good up, never NaN
+    np.testing.assert_allclose(out[2]["q"], frames.quat_from_up(np.array([0, 0.6, 0.8])), atol=1e-12)
+    assert list(out[2]["bias"]) == [0.0, 0.0, 0.0]
 
 
 def test_register_refuses_bad_or_duplicate_names():

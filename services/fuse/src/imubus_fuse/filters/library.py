@@ -37,6 +37,16 @@ def outputs(quat, bias, row):
     return True
 
 
+@kernel
+def outputs_and_record(quat, bias, row, out, src, flags):
+    """outputs(), then, if they were good, the ATTITUDE payload out from them and the CALIBRATED payload src
+    (driver.give_payload): a live message's step in one call after the library's."""
+    if not outputs(quat, bias, row):
+        return False
+    driver.give_payload(out, src, row, flags)
+    return True
+
+
 class LibraryFilter(Filter):
     """A filter stepped through a library: the driver decides (driver.admit), the library steps.
 
@@ -59,7 +69,8 @@ class LibraryFilter(Filter):
         # reading it and making its record; and the batches' guard. Loaded now, not when the first sample arrives.
         self._decide_one = entry(driver.decide_one, self._in, False, self.params.max_dt, self.has_bias, self._counts)
         self._outputs = entry(outputs, np.zeros(4), NO_BIAS, self._row)
-        self._admit = self._give = None  # of driver.admit_payload and give_payload: loaded by the first message
+        self._admit = self._give = self._finish = None  # of driver.admit_payload, give_payload and
+        # outputs_and_record: loaded by the first message
         empty = np.zeros(0, dtype=np.int64)  # (no samples: nothing changes, nothing is counted)
         driver.decide(self._in[:0], False, self.params.max_dt, self.has_bias, self._counts, empty, np.zeros(0), empty)
 
@@ -89,7 +100,7 @@ class LibraryFilter(Filter):
 
     def fuse_message(self, src, out, t_last: int, before: int) -> tuple[int, int]:
         # A payload of one sample, as live at a sample per message: read and guarded in one compiled call, stepped,
-        # its outputs and record made in two more. Anything else (types entry() is not loaded for) goes the general way.
+        # its outputs and record made in one more. Anything else (types entry() is not loaded for) goes the general way.
         if type(src) is not bytes or type(out) is not bytearray or codec.count(src) != 1:
             return NOT_FUSED, t_last
         max_dt, has_bias = self.params.max_dt, self.has_bias
@@ -97,13 +108,20 @@ class LibraryFilter(Filter):
             self._admit = entry(driver.admit_payload, src, self._in, t_last, before, False, max_dt, has_bias,
                                 self._counts)
             self._give = entry(driver.give_payload, out, src, self._row, 0)
+            self._finish = entry(outputs_and_record, np.zeros(4), NO_BIAS, self._row, out, src, 0)
         action, dt, flags, t = self._admit(src, self._in, t_last, before, self._initialised, max_dt, has_bias,
                                            self._counts)
         if action == NOT_FUSED:
             return NOT_FUSED, t_last
         if action != driver.REJECT:
             self._initialised = action >= driver.INIT
-        flags = self._one(action, dt, flags)
+        if action == driver.STEP:
+            quat, bias = self._step(dt, not flags & GYRO_SKIPPED, not flags & ACC_IGNORED)
+            if self._finish(quat, bias, self._row, out, src, flags):
+                return (-1, t_last) if flags & INPUT_REJECTED else (0, t)
+            flags = self._restart(flags)
+        else:
+            flags = self._one(action, dt, flags)
         self._give(out, src, self._row, flags)
         return (-1, t_last) if flags & INPUT_REJECTED else (0, t)
 
@@ -132,11 +150,16 @@ class LibraryFilter(Filter):
         elif action == driver.STEP:
             quat, bias = self._step(dt, not flags & GYRO_SKIPPED, not flags & ACC_IGNORED)
             if not self._outputs(quat, bias, self._row):
-                # Never publish a broken state: a fresh library from the last good up, as if read.
-                self._counts[_NUMERIC] += 1
-                counts, initialised, before = self._counts, self._initialised, self._row[4:7].copy()
-                self.reset()
-                self._counts, self._initialised = counts, initialised
-                self._initialise(before)
-                flags |= INPUT_REJECTED
+                flags = self._restart(flags)
         return flags
+
+    def _restart(self, flags: int) -> int:
+        """The safety net, for a step whose outputs were broken: never publish them, but a fresh library from the
+        last good up, as if read; the sample's flags, now with INPUT_REJECTED."""
+        self._counts[_NUMERIC] += 1
+        kept = self._counts, self._initialised, self._admit, self._give, self._finish  # (the entries: same types)
+        before = self._row[4:7].copy()
+        self.reset()
+        self._counts, self._initialised, self._admit, self._give, self._finish = kept
+        self._initialise(before)
+        return flags | INPUT_REJECTED
