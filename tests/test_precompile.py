@@ -35,8 +35,9 @@ START = textwrap.dedent("""
                 for i in range(2):  # the first message starts the filter, the next is the usual one
                     runner.fuse(codec.encode(messages.Kind.CALIBRATED, out[i:i + 1]),
                                 codec.new_payload(messages.Kind.ATTITUDE, 1))
-                attitude.Runner(f).run(out["t_sensor_ns"], out["gyro"], out["acc"], out["flags"],
-                                       out["calibration_id"])
+                # A message of several samples, as the service fuses it: decoded, into a payload of as many.
+                attitude.Runner(f).fuse(codec.decode(codec.encode(messages.Kind.CALIBRATED, out))[1],
+                                        codec.new_payload(messages.Kind.ATTITUDE, len(out)))
     print(sorted({e.data["dispatcher"].py_func.__qualname__ for _, e in compiled.buffer}))
 """)
 
