@@ -59,18 +59,20 @@ class LibraryFilter(Filter):
     is not finite, from its last good up.
     """
 
+    # The compiled entries of a live message (driver.admit_payload, give_payload, outputs_and_record): loaded by the
+    # first one, and kept by reset(), which does not change the types they are for.
+    _admit = _give = _finish = None
+
     def reset(self) -> None:
         super().reset()
         self._initialised = False
         self._in = np.zeros(1, dtype=SAMPLE)
         self._in_flat = self._in.view(np.float64)
         self._row = np.array(IDENTITY + UP + (0.0, 0.0, 0.0))
-        # The compiled entries (imubus_contract.compiled) of the guard, of outputs() and, for a live message, of
-        # reading it and making its record; and the batches' guard. Loaded now, not when the first sample arrives.
+        # The compiled entries (imubus_contract.compiled) of the guard and of outputs(), and the batches' guard.
+        # Loaded now, not when the first sample arrives.
         self._decide_one = entry(driver.decide_one, self._in, False, self.params.max_dt, self.has_bias, self._counts)
         self._outputs = entry(outputs, np.zeros(4), NO_BIAS, self._row)
-        self._admit = self._give = self._finish = None  # of driver.admit_payload, give_payload and
-        # outputs_and_record: loaded by the first message
         empty = np.zeros(0, dtype=np.int64)  # (no samples: nothing changes, nothing is counted)
         driver.decide(self._in[:0], False, self.params.max_dt, self.has_bias, self._counts, empty, np.zeros(0), empty)
 
@@ -118,7 +120,7 @@ class LibraryFilter(Filter):
         if action == driver.STEP:
             quat, bias = self._step(dt, not flags & GYRO_SKIPPED, not flags & ACC_IGNORED)
             if self._finish(quat, bias, self._row, out, src, flags):
-                return (-1, t_last) if flags & INPUT_REJECTED else (0, t)
+                return 0, t  # (a step is never a rejected sample)
             flags = self._restart(flags)
         else:
             flags = self._one(action, dt, flags)
@@ -157,9 +159,8 @@ class LibraryFilter(Filter):
         """The safety net, for a step whose outputs were broken: never publish them, but a fresh library from the
         last good up, as if read; the sample's flags, now with INPUT_REJECTED."""
         self._counts[_NUMERIC] += 1
-        kept = self._counts, self._initialised, self._admit, self._give, self._finish  # (the entries: same types)
-        before = self._row[4:7].copy()
+        counts, initialised, before = self._counts, self._initialised, self._row[4:7].copy()
         self.reset()
-        self._counts, self._initialised, self._admit, self._give, self._finish = kept
+        self._counts, self._initialised = counts, initialised
         self._initialise(before)
         return flags | INPUT_REJECTED
