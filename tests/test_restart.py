@@ -5,7 +5,7 @@ import json
 import threading
 
 import numpy as np
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from conftest import start_service, stop_service, wait_until
@@ -47,16 +47,21 @@ def _reference(last, seq, flags):
     return after_hole, restart, missing, restarts
 
 
+TOP_SEQ = 2**64 - 1  # the largest u8 seq
+
+
 @settings(max_examples=200, deadline=None)
-@given(st.lists(st.lists(st.tuples(st.sampled_from([1, 1, 1, 2, 0, -3]), st.booleans()), max_size=6),
-                max_size=8))
+@given(st.lists(st.lists(st.tuples(st.sampled_from([1, 1, 1, 2, 0, -3, "top", "zero"]), st.booleans()),
+                         max_size=6), max_size=8))
+@example([[(1, False), ("top", False), ("zero", False), (1, False)]])
 def test_seq_watch_agrees_with_a_sample_by_sample_reference(batches):
-    # Mostly batches that go on by one (the usual case), with holes, steps back and RESTART flags.
+    # Mostly batches that go on by one (the usual case), with holes, steps back, RESTART flags, and the largest
+    # seq followed by 0: a step back (in int64 it would look like a step of one).
     w, last, seq = SeqWatch(), None, 100
     for batch in batches:
         seqs, flags = [], []
         for step, flagged in batch:
-            seq += step
+            seq = TOP_SEQ if step == "top" else 0 if step == "zero" else (seq + step) % 2**64
             seqs.append(seq)
             flags.append(RESTART if flagged else 0)
         seen = w.observe(np.array(seqs, dtype=np.uint64), np.array(flags, dtype=np.uint32))

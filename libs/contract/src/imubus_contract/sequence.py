@@ -37,7 +37,18 @@ class SeqWatch:
     """
 
     def __init__(self):
-        self.last: int | None = None  # seq of the last sample seen
+        # (whether a sample was seen, the seq of the last one): an array, so that a stage's compiled code can
+        # follow the stream itself (see follows()).
+        self.state = np.zeros(2, dtype=np.uint64)
+
+    @property
+    def last(self) -> int | None:
+        """The seq of the last sample seen (None: none yet)."""
+        return int(self.state[1]) if self.state[0] else None
+
+    @last.setter
+    def last(self, seq: int) -> None:
+        self.state[0], self.state[1] = 1, seq
 
     def observe(self, seq: np.ndarray, flags: np.ndarray) -> Seen:
         """What one batch's seq (u8) and flags (u4) show."""
@@ -47,14 +58,19 @@ class SeqWatch:
         if self._follows_on(seq, flags):  # the usual batch: checked in a few scalar steps
             self.last = int(seq[-1])
             return in_order(n)
-        seq = np.asarray(seq).astype(np.int64)
+        # As u8, as follows() compares Python ints: a seq not above the one before is a restart, also the largest
+        # seq followed by 0 (in int64 that would be a step of one).
+        seq = np.asarray(seq).astype(np.uint64)
         prev = np.empty_like(seq)
         prev[1:] = seq[:-1]
-        prev[0] = seq[0] - 1 if self.last is None else self.last
-        step = seq - prev
-        restart = ((np.asarray(flags) & RESTART) != 0) | (step <= 0)
+        prev[0] = 0 if self.last is None else self.last
+        forward = seq > prev
+        step = np.where(forward, seq - prev, 0)
+        if self.last is None:  # a stream's first sample goes on from nothing
+            forward[0], step[0] = True, 1
+        restart = ((np.asarray(flags) & RESTART) != 0) | ~forward
         after_hole = ~restart & (step > 1)
-        seen = Seen(after_hole, restart, int((step[after_hole] - 1).sum()),
+        seen = Seen(after_hole, restart, sum(int(k) - 1 for k in step[after_hole]),
                     int(np.count_nonzero(restart[1:] if self.last is None else restart)))
         self.last = int(seq[-1])
         return seen
@@ -71,10 +87,12 @@ class SeqWatch:
     def follows(self, seq: int, flags: int) -> bool:
         """Whether one sample (its seq and flags) goes on by one from the last seen, without RESTART: then it
         is seen, with nothing to flag. A sample that does not is left for follow() (a sample a message: the
-        usual case in a few steps)."""
-        if self.last is None or seq != self.last + 1 or flags & RESTART:
+        usual case in a few steps). Compiled code does the same on self.state: a seq above the last one by
+        one, compared as u8, so that the largest seq is not followed by 0."""
+        state = self.state
+        if flags & RESTART or not state[0] or seq != state.item(1) + 1:
             return False
-        self.last = seq
+        state[1] = seq
         return True
 
     def follow(self, batch: np.ndarray) -> Seen:
