@@ -21,6 +21,7 @@ from imubus_calibrate.convert import Conversion
 from imubus_calibrate.profiles import load_profile
 from imubus_contract import codec
 from imubus_contract.messages import Kind
+from imubus_contract.sequence import SeqWatch
 from imubus_fuse import attitude, filters
 
 
@@ -29,14 +30,15 @@ def pieces(n: int):
     raw, _ = Simulator(1000.0, 0).next_batch(n, 0)
     raw["t_host_ns"] = raw["t_sensor_ns"]
     conversion = Conversion(load_profile("acc_gyro"))
-    tracker = BiasTracker()
+    tracker, seqs = BiasTracker(), SeqWatch()
     raw_payloads = [codec.encode(Kind.RAW, raw[i:i + 1]) for i in range(n)]
     calibrated = [conversion.calibrate(raw[i:i + 1])[0] for i in range(n)]
     cal_payloads = [codec.encode(Kind.CALIBRATED, c) for c in calibrated]
     runners = {name: attitude.Runner(filters.create(name)) for name in ("inertial", "vqf")}
 
     def convert_and_track(i):  # as the live service calls it: payload to payload, no array made
-        _, rest = conversion.fill_and_track(raw_payloads[i], codec.new_payload(Kind.CALIBRATED, 1), 0, tracker)
+        *_, rest = conversion.fill_and_track(raw_payloads[i], codec.new_payload(Kind.CALIBRATED, 1), 0, tracker,
+                                             seqs.state)
         if rest is not None:  # (the service calls it once the payload is sent)
             rest()
 

@@ -6,6 +6,8 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from hypothesis import example, given, settings
+from hypothesis import strategies as st
 
 from imubus_acquire.board import BoardParams
 from imubus_acquire.sim import Simulator
@@ -15,6 +17,7 @@ from imubus_calibrate.profiles import load_profile
 from imubus_calibrate.service import LiveCalibration
 from imubus_calibrate.stillness import StillLimits
 from imubus_contract import codec, messages
+from imubus_contract.sequence import SeqWatch
 
 G = 9.80665
 RATE_HZ = 100.0
@@ -135,6 +138,35 @@ def test_the_live_service_tracks_message_by_message_as_the_offline_tracker(finis
     expected["gyro"] = offline.update(expected["t_sensor_ns"], expected["gyro"], expected["acc"])
     np.testing.assert_array_equal(got, expected)
     assert live.tracker.updates == offline.updates > 0
+
+
+TOP_SEQ = 2**64 - 1
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from([1, 1, 1, 2, 0, -3, "top", "zero"]), st.booleans()), min_size=1,
+                max_size=25))
+@example([(1, False), ("top", False), ("zero", False), (1, False), (1, True), (1, False)])
+def test_the_live_service_follows_one_sample_messages_as_seq_watch(steps):
+    # calibrate tells a one-sample message that goes on from its compiled call, on SeqWatch's state: the same
+    # flags and counts as SeqWatch.follow() over the same records, through holes, steps back, RESTART flags, and
+    # the largest seq followed by 0 (a step back, not the next seq).
+    raw, _ = Simulator(1000.0, seed=4).next_batch(len(steps), 0)
+    seq = 100
+    for k, (step, flagged) in enumerate(steps):
+        seq = TOP_SEQ if step == "top" else 0 if step == "zero" else (seq + step) % 2**64  # as u8
+        raw["seq"][k], raw["flags"][k] = seq, messages.RESTART if flagged else 0
+    seen = []
+    svc = SimpleNamespace(log=logging.getLogger("test_bias"), device="live0", detail=None,
+                          count=lambda *a: None, drop=lambda *a: None, count_seen=seen.append)
+    live = LiveCalibration(svc, load_profile("acc_gyro"), StillLimits(), measure=False)
+    got = np.concatenate([codec.view(live.process(codec.encode(messages.Kind.RAW, raw[k:k + 1]), 1)[0])[1]
+                          for k in range(len(raw))])
+    expected, watch = Conversion(load_profile("acc_gyro")).calibrate_batch(raw), SeqWatch()
+    shown = [watch.follow(expected[k:k + 1]) for k in range(len(raw))]
+    assert got["flags"].tolist() == (expected["flags"] | messages.ZERO_RATE_UNCALIBRATED).tolist()
+    assert [(s.missing, s.restarts) for s in seen] == [(s.missing, s.restarts) for s in shown if not s.in_order]
+    assert live.seqs.last == watch.last == int(raw["seq"][-1])
 
 
 @pytest.mark.parametrize("axis", [0, 1])

@@ -9,8 +9,9 @@ from imubus_contract import codec, messages
 from imubus_contract.compiled import entry
 from imubus_contract.units import DEG, STANDARD_GRAVITY
 
-from .calibration import Calibration
+from .bias import STATES
 from .bias_kernel import ASSESS, DONE
+from .calibration import Calibration
 from .kernel import MAX_CHANNELS, PARAMS, calibrate_payload, calibrate_rows
 from .profiles import AXES, Profile
 
@@ -166,30 +167,31 @@ class Conversion:
         place: the live path; how many samples are not finite."""
         return calibrate_rows(self._params, self._z_absent | extra_flags, self._no_bias, raw, out)
 
-    def fill_and_track(self, raw_payload: bytes, payload: bytearray, extra_flags: int, tracker):
+    def fill_and_track(self, raw_payload: bytes, payload: bytearray, extra_flags: int, tracker, seq: np.ndarray):
         """fill() of a checked RAW payload's records into a CALIBRATED payload of as many (codec.new_payload), then
         tracker.correct() over them (a BiasTracker), in one compiled call for the most part: (how many samples
-        are not finite, None or what is left to do). With non-finite samples nothing is tracked: the caller drops
+        are not finite, whether the one sample followed the stream whose SeqWatch.state is seq, the tracker's
+        state (bias.STATES), None or what is left to do). With non-finite samples nothing is tracked: the caller drops
         them, then corrects what is left. What is left, a function to call before the tracker takes more, is the
         tracker's Python part (a rest window to assess) once every record is written: the payload can be sent
         first."""
-        args = (self._params, self._z_absent | extra_flags, raw_payload, payload, *tracker.kernel_args)
+        args = (self._params, self._z_absent | extra_flags, raw_payload, payload, *tracker.kernel_args, seq)
         if type(raw_payload) is bytes and type(payload) is bytearray:  # a live message: the types entry() is for
             if self._live is None:
                 self._live = entry(calibrate_payload, *args)
-            non_finite, i, why = self._live(*args)
+            non_finite, i, why, followed, code = self._live(*args)
         else:
-            non_finite, i, why = calibrate_payload(*args)
+            non_finite, i, why, followed, code = calibrate_payload(*args)
         if non_finite or why == DONE:
-            return non_finite, None
+            return non_finite, followed, STATES[code], None
 
         def rest():
             tracker.resume(codec.records(payload), i, why)
 
         if why == ASSESS and i == codec.count(payload) - 1:  # the last sample's gyro is corrected already
-            return 0, rest
+            return 0, followed, STATES[code], rest
         rest()  # a window to assess, or a buffer to grow, before the records that follow are written
-        return 0, None
+        return 0, followed, tracker.state, None
 
 
 def _params(c: Conversion) -> np.ndarray:

@@ -7,7 +7,7 @@ call)."""
 import numba
 import numpy as np
 from imubus_contract.codec import HEADER_SIZE
-from imubus_contract.messages import CALIBRATED, RAW
+from imubus_contract.messages import CALIBRATED, RAW, RESTART
 
 from .bias_kernel import track
 
@@ -66,18 +66,25 @@ def calibrate_rows(params, add_flags, bias, raw, out):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def calibrate_payload(params, add_flags, raw_payload, payload, state, track_params, win, pend):
+def calibrate_payload(params, add_flags, raw_payload, payload, state, track_params, win, pend, seq):
     """calibrate_rows() without a bias of a checked RAW payload's records (bytes) into a CALIBRATED payload (a
     bytearray) of as many, then bias_kernel.track() over them, their gyro corrected in place: a live message's
-    work in one call. (non-finite samples, then track()'s (i, why)); with non-finite samples nothing is tracked
-    (why NOT_TRACKED): the caller drops them first. The records are viewed here, as an array made in Python for
-    each message costs more than the conversion (a structured view made and freed per message: 25 to 30 us a
-    sample in a live stage)."""
+    work in one call. (non-finite samples, then track()'s (i, why), whether the one sample followed the stream
+    (SeqWatch.follows() on its state seq), the tracker's state); with non-finite samples nothing is tracked (why
+    NOT_TRACKED): the caller drops them first. The records are viewed here, as an array made in Python for each
+    message costs more than the conversion (a structured view made and freed per message: 25 to 30 us a sample
+    in a live stage), and so is the seq, for less than the two calls that would read and test it."""
     raw = np.frombuffer(raw_payload, np.uint8)[HEADER_SIZE:].view(RAW)
     out = np.frombuffer(payload, np.uint8)[HEADER_SIZE:].view(CALIBRATED)
     non_finite = calibrate_rows(params, add_flags, np.zeros(3), raw, out)
+    followed = False
+    if out.shape[0] == 1:
+        r = out[0]
+        followed = seq[0] != 0 and r.seq > seq[1] and r.seq - seq[1] == 1 and not r.flags & RESTART
+        if followed:
+            seq[1] = r.seq
     if non_finite:
-        return non_finite, 0, NOT_TRACKED
+        return non_finite, 0, NOT_TRACKED, followed, state[0].state
     gyro = out["gyro"]
     i, why = track(state, track_params, win, pend, out["t_sensor_ns"], 1e9, gyro, out["acc"], gyro, 0)
-    return 0, i, why
+    return 0, i, why, followed, state[0].state

@@ -98,12 +98,13 @@ class LiveCalibration:
             extra = 0 if self._zero_measured() else messages.ZERO_RATE_UNCALIBRATED
             payload = codec.new_payload(messages.Kind.CALIBRATED, n)
             tracking = self.tracker is not None and not measuring
-            if tracking:  # the conversion and the bias tracker in one call, as a sample a message needs
-                non_finite, self._rest = self.conversion.fill_and_track(raw_payload, payload, extra, self.tracker)
+            if tracking:  # the conversion, the bias tracker and the seq in one call, as a sample a message needs
+                non_finite, followed, bias_state, self._rest = self.conversion.fill_and_track(
+                    raw_payload, payload, extra, self.tracker, self.seqs.state)
             else:
                 non_finite = self.conversion.fill(codec.records(raw_payload), codec.records(payload), extra)
-            # The flags come with the records: flagged in payload. One sample that goes on is told from its header.
-            if n != 1 or not self.seqs.follows(*codec.first_seq_and_flags(payload)):
+                followed = n == 1 and self.seqs.follows(*codec.first_seq_and_flags(payload))
+            if not followed:  # the flags come with the records: flagged in payload
                 self.svc.count_seen(self.seqs.follow(codec.records(payload)))
             if non_finite:
                 self.svc.drop("non_finite", f"{non_finite} sample(s) with non-finite values", non_finite)
@@ -114,8 +115,9 @@ class LiveCalibration:
                 out[:] = kept
                 if tracking:
                     self.tracker.correct(out)
+                    bias_state = self.tracker.state
             if tracking:
-                if self.tracker.state != self._bias_state:
+                if bias_state != self._bias_state:
                     self._log_bias_state()
             elif self.tracker is not None:
                 codec.records(payload)["gyro"] -= self.tracker.bias  # held while the zero rate is measured
@@ -297,7 +299,7 @@ def warm(conversion: Conversion, still: StillLimits) -> None:
     raw_payload, payload = codec.encode(messages.Kind.RAW, messages.empty(messages.Kind.RAW, 0)), \
         codec.new_payload(messages.Kind.CALIBRATED, 0)
     conversion.fill(codec.records(raw_payload), codec.records(payload))
-    conversion.fill_and_track(raw_payload, payload, 0, tracker)  # nothing is left to do with no samples
+    conversion.fill_and_track(raw_payload, payload, 0, tracker, SeqWatch().state)  # nothing is left to do
     assess(np.arange(2.0), np.ones((2, 3)), np.zeros((2, 2)), still)
     rows = np.column_stack([np.arange(2.0), np.ones((2, 3)), np.zeros((2, 2))])
     assess(rows[:, 0], rows[:, 1:4], rows[:, 4:], still)  # a row buffer's columns, as the bias tracker passes them
