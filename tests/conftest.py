@@ -4,6 +4,7 @@ import atexit
 import importlib.util
 import json
 import os
+import random
 import shutil
 import signal
 import socket
@@ -26,11 +27,36 @@ SHARED_DATA = REPO.parent / "shared" / "data"
 EXTERNAL_FUSE = REPO / "examples" / "external_fuse" / "external_fuse.py"  # a fusion service outside imubus
 
 
+def _ephemeral_low() -> int:
+    """The lowest port the kernel gives a client socket (Linux's default if it cannot be read)."""
+    try:
+        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768
+
+
+_EPHEMERAL_LOW = _ephemeral_low()
+_handed_out: set[int] = set()
+
+
 def free_port() -> int:
-    """A TCP port on loopback that is free right now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A TCP port on loopback that is free right now, below the kernel's range for client sockets, and not given
+    out before in this run. From inside that range, a peer that retries connecting to the port before its listener
+    is up can be given it as its own and connect to itself (TCP self-connect), holding it: the listener then fails
+    with "Address already in use"."""
+    below = _EPHEMERAL_LOW > 11024  # else the kernel's range starts low: take the port it gives
+    for _ in range(1000):
+        port = random.randrange(_EPHEMERAL_LOW - 10000, _EPHEMERAL_LOW) if below else 0
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            port = s.getsockname()[1]
+        if port not in _handed_out:
+            _handed_out.add(port)
+            return port
+    raise RuntimeError("no free TCP port on loopback")
 
 
 def wait_until(predicate, timeout: float = 10.0, interval: float = 0.02, what: str = "condition"):
