@@ -1,5 +1,6 @@
 """Following one input stream's seq: samples missing before each sample, and where the stream restarted."""
 
+import array
 import functools
 from dataclasses import dataclass
 
@@ -37,14 +38,16 @@ class SeqWatch:
     """
 
     def __init__(self):
-        # (whether a sample was seen, the seq of the last one): an array, so that a stage's compiled code can
-        # follow the stream itself (see follows()).
-        self.state = np.zeros(2, dtype=np.uint64)
+        # (whether a sample was seen, the seq of the last one): a buffer a stage's compiled code can follow the
+        # stream on itself (see follows()). An array.array, not numpy's: Python reads its items without making a
+        # numpy scalar, which made follows() about 15 us dearer woken every 5 ms, as a 200 Hz stage is.
+        self.state = array.array("Q", (0, 0))
 
     @property
     def last(self) -> int | None:
         """The seq of the last sample seen (None: none yet)."""
-        return int(self.state[1]) if self.state[0] else None
+        state = self.state
+        return state[1] if state[0] else None
 
     @last.setter
     def last(self, seq: int) -> None:
@@ -90,7 +93,7 @@ class SeqWatch:
         usual case in a few steps). Compiled code does the same on self.state: a seq above the last one by
         one, compared as u8, so that the largest seq is not followed by 0."""
         state = self.state
-        if flags & RESTART or not state[0] or seq != state.item(1) + 1:
+        if flags & RESTART or not state[0] or seq != state[1] + 1:
             return False
         state[1] = seq
         return True

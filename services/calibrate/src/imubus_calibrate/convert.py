@@ -167,7 +167,7 @@ class Conversion:
         place: the live path; how many samples are not finite."""
         return calibrate_rows(self._params, self._z_absent | extra_flags, self._no_bias, raw, out)
 
-    def fill_and_track(self, raw_payload: bytes, payload: bytearray, extra_flags: int, tracker, seq: np.ndarray):
+    def fill_and_track(self, raw_payload: bytes, payload: bytearray, extra_flags: int, tracker, seq):
         """fill() of a checked RAW payload's records into a CALIBRATED payload of as many (codec.new_payload), then
         tracker.correct() over them (a BiasTracker), in one compiled call for the most part: (how many samples
         are not finite, whether the one sample followed the stream whose SeqWatch.state is seq, the tracker's
